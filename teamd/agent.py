@@ -1,0 +1,530 @@
+"""The robot daemon: Algorithm 1 of the paper as structured asyncio.
+
+One :class:`Agent` runs on each robot. Its ``run`` method owns one TaskGroup with named tasks:
+
+- ``radio-receive``: neighbours' coordinates (Algorithm 1 line 3);
+- ``membership``: liveliness of the team; the TDMA schedule re-forms over the robots alive;
+- ``odometry``: wheel odometry into the Localizer, and the pose history scans are matched to;
+- ``tdma-window``: in this robot's window, drive, range to the robots standing still and
+  trilaterate through the Localizer (lines 4-8); it falls back to odometry with < 3 anchors;
+- ``lidar``: each scan updates the map only if a pose estimate lies within ``sync_timeout_s``
+  (100 ms in the paper) of the scan's stamp (lines 9-10);
+- ``publish-pose`` (10 Hz) and ``publish-map`` (changed tiles, 1 Hz) (line 11);
+- ``map-queryable``: serves tiles newer than what a sink holds.
+
+The devices come in through ``teamd.io.base`` interfaces, so simulation or hardware is chosen by
+configuration alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import logging
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from teamd.config import AgentConfig
+from teamd.drive import DriveParams, drive_command
+from teamd.errors import DeviceError, TeamdError, WireError
+from teamd.grid import GridConfig, OccupancyGrid
+from teamd.io.base import Lidar, MotorBase, RangingRadio, Scan
+from teamd.localize import Localizer, PoseEstimate, select_anchors
+from teamd.mesh import Mesh, Overflow, Query
+from teamd.tdma_clock import Clock, TdmaSchedule
+from teamd.wire import (
+    DropCounter,
+    Keys,
+    PoseMsg,
+    RangeObs,
+    RangesMsg,
+    TileMsg,
+    TileRequest,
+    decode,
+    encode,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Agent", "AgentDevices", "NeighbourTable", "PoseHistory"]
+
+
+@dataclass
+class AgentDevices:
+    radio: RangingRadio
+    lidar: Lidar
+    base: MotorBase
+
+
+@dataclass(frozen=True, slots=True)
+class Neighbour:
+    robot_id: int
+    xy: tuple[float, float]
+    cov_xy: tuple[float, float, float, float]
+    moving: bool
+    source: str
+    stamp_s: float
+    received_s: float
+
+
+class NeighbourTable:
+    """The latest coordinates of every other robot, as received over the radio."""
+
+    def __init__(self) -> None:
+        self._by_id: dict[int, Neighbour] = {}
+
+    def update(self, msg: PoseMsg, received_s: float) -> None:
+        old = self._by_id.get(msg.robot)
+        if old is not None and old.stamp_s > msg.t:
+            return  # at-least-once delivery may reorder; keep the newest
+        c = msg.cov
+        self._by_id[msg.robot] = Neighbour(
+            msg.robot, (msg.x, msg.y), (c[0], c[1], c[3], c[4]), msg.moving, msg.source,
+            msg.t, received_s,
+        )  # fmt: skip
+
+    def forget(self, robot_id: int) -> None:
+        self._by_id.pop(robot_id, None)
+
+    def get(self, robot_id: int) -> Neighbour | None:
+        return self._by_id.get(robot_id)
+
+    def anchors(
+        self, now_s: float, alive: set[int], exclude: int, max_age_s: float
+    ) -> list[Neighbour]:
+        """Neighbours usable as instantaneous anchors: alive, standing still, recently heard."""
+        return [
+            n
+            for rid, n in sorted(self._by_id.items())
+            if rid != exclude
+            and rid in alive
+            and not n.moving
+            and now_s - n.received_s <= max_age_s
+        ]
+
+    def __len__(self) -> int:
+        return len(self._by_id)
+
+
+class PoseHistory:
+    """Timestamped pose estimates, for matching LiDAR scans to poses (the paper's sync timeout)."""
+
+    def __init__(self, maxlen: int = 256) -> None:
+        self._t: deque[float] = deque(maxlen=maxlen)
+        self._p: deque[tuple[float, float, float]] = deque(maxlen=maxlen)
+
+    def append(self, t_s: float, pose: tuple[float, float, float]) -> None:
+        if self._t and t_s < self._t[-1]:
+            return
+        self._t.append(t_s)
+        self._p.append(pose)
+
+    def at(self, t_s: float, tolerance_s: float) -> tuple[float, float, float] | None:
+        """The pose at ``t_s``, interpolated between neighbours no further than ``tolerance_s``."""
+        if not self._t:
+            return None
+        ts = list(self._t)
+        i = bisect.bisect_left(ts, t_s)
+        if i < len(ts) and ts[i] == t_s:
+            return self._p[i]
+        before = i - 1 if i > 0 else None
+        after = i if i < len(ts) else None
+        if before is not None and after is not None:
+            t0, t1 = ts[before], ts[after]
+            if t_s - t0 <= tolerance_s and t1 - t_s <= tolerance_s:
+                a = (t_s - t0) / (t1 - t0)
+                p0, p1 = self._p[before], self._p[after]
+                dth = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
+                return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
+        best = min((j for j in (before, after) if j is not None), key=lambda j: abs(ts[j] - t_s))
+        return self._p[best] if abs(ts[best] - t_s) <= tolerance_s else None
+
+
+@dataclass
+class AgentCounters:
+    fixes: int = 0
+    fallbacks: int = 0
+    ranges_ok: int = 0
+    ranges_missing: int = 0
+    scans: int = 0
+    scans_integrated: int = 0
+    scans_unsynced: int = 0
+    scans_skipped_static: int = 0
+    poses_sent: int = 0
+    tiles_sent: int = 0
+    queries_served: int = 0
+    device_errors: int = 0
+    schedule_reforms: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class Agent:
+    """One robot's TEAM daemon."""
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        devices: AgentDevices,
+        mesh: Mesh,
+        clock: Clock,
+        *,
+        initial_pose: tuple[float, float, float] | None = None,
+    ) -> None:
+        self.config = config
+        self.id = config.robot_id
+        self.devices = devices
+        self.mesh = mesh
+        self.clock = clock
+        self.keys = Keys(config.team)
+        pose0 = initial_pose if initial_pose is not None else config.initial_pose
+        if pose0 is None:
+            raise TeamdError(
+                f"robot {self.id}: no initial pose; unknown initial positions need the "
+                "pairwise-range initialisation (teamd.init)"
+            )
+        self.localizer = Localizer(pose0, estimator=config.estimator, stamp_s=clock.now())
+        self.grid = OccupancyGrid(GridConfig(resolution_m=config.grid_resolution_m))
+        self.history = PoseHistory()
+        self.history.append(clock.now(), pose0)
+        self.neighbours = NeighbourTable()
+        self.drops = DropCounter()
+        self.counters = AgentCounters()
+        members = set(config.team_members) | {self.id}
+        self.alive: set[int] = {self.id}
+        self._expected = members
+        self.schedule = TdmaSchedule(
+            sorted(members), window_s=config.window_s, buffer_s=config.buffer_s, mode=config.mode
+        )
+        self.moving = False
+        self._latest_scan: Scan | None = None
+        self._last_integrated: tuple[float, float, float] | None = None
+        self._pose_seq = 0
+        self._window = 0
+        self._odom_origin: tuple[float, float, float] | None = None
+        self.drive = DriveParams(max_v_mps=devices.base.max_v_mps)
+        self._waypoint = 0
+
+    # -- public state -------------------------------------------------------------------------
+    @property
+    def pose(self) -> PoseEstimate:
+        return self.localizer.pose
+
+    def status(self) -> dict[str, object]:
+        p = self.pose
+        return {
+            "robot": self.id,
+            "pose": [p.x_m, p.y_m, p.theta_rad],
+            "source": p.source,
+            "alive": sorted(self.alive),
+            "moving": self.moving,
+            "tiles": len(self.grid.tiles),
+            "counters": dict(self.counters.__dict__),
+            "drops": self.drops.as_dict(),
+        }
+
+    # -- the daemon ---------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Run until cancelled. Leaving, even on error, stops the motors."""
+        token = self.mesh.liveliness_token(self.keys.alive(self.id))
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._radio_receive(), name=f"r{self.id}-radio-receive")
+                tg.create_task(self._membership(), name=f"r{self.id}-membership")
+                tg.create_task(self._odometry(), name=f"r{self.id}-odometry")
+                tg.create_task(self._tdma_window(), name=f"r{self.id}-tdma-window")
+                tg.create_task(self._lidar(), name=f"r{self.id}-lidar")
+                tg.create_task(self._publish_pose(), name=f"r{self.id}-publish-pose")
+                tg.create_task(self._publish_map(), name=f"r{self.id}-publish-map")
+                tg.create_task(self._map_queryable(), name=f"r{self.id}-map-queryable")
+        finally:
+            token.undeclare()
+            try:
+                await self.devices.base.stop()
+            except (DeviceError, TimeoutError) as exc:
+                log.warning("robot %d: could not stop the base on exit: %s", self.id, exc)
+
+    # -- radio receive (Algorithm 1 line 3) ---------------------------------------------------
+    async def _radio_receive(self) -> None:
+        sub = self.mesh.subscribe(
+            self.keys.all_poses(), maxsize=256, overflow=Overflow.LATEST_PER_KEY
+        )
+        async with sub:
+            async for sample in sub:
+                try:
+                    msg = decode(sample.key, sample.payload, self.keys)
+                except WireError as exc:
+                    self.drops.count(exc)
+                    continue
+                if not isinstance(msg, PoseMsg) or msg.robot == self.id:
+                    continue
+                self.neighbours.update(msg, self.clock.now())
+
+    # -- membership ---------------------------------------------------------------------------
+    async def _membership(self) -> None:
+        async for key, alive in self.mesh.watch_liveliness(self.keys.all_alive()):
+            try:
+                rid = self.keys.robot_of(key)
+            except WireError as exc:
+                self.drops.count(exc)
+                continue
+            before = set(self.alive)
+            if alive:
+                self.alive.add(rid)
+            elif rid != self.id:
+                self.alive.discard(rid)
+                self.neighbours.forget(rid)
+            if self.alive != before:
+                self._reform()
+
+    def _reform(self) -> None:
+        members = sorted(self.alive | ({self.id}))
+        self.schedule = self.schedule.reform(members, self.clock.now())
+        self.counters.schedule_reforms += 1
+        log.info("robot %d: schedule re-formed over %s", self.id, members)
+
+    # -- odometry -----------------------------------------------------------------------------
+    async def _odometry(self) -> None:
+        period = 1.0 / self.config.odom_rate_hz
+        while True:
+            try:
+                odom = await self.devices.base.read_odometry(timeout_s=None)
+            except (DeviceError, TimeoutError) as exc:
+                self.counters.device_errors += 1
+                log.debug("robot %d odometry: %s", self.id, exc)
+                await self.clock.sleep(period)
+                continue
+            est = self.localizer.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+            self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
+            await self.clock.sleep(period)
+
+    # -- TDMA window (Algorithm 1 lines 4-8) --------------------------------------------------
+    async def _wait_for_team(self) -> None:
+        """Start only when the expected team is visible (or after a grace period)."""
+        deadline = self.clock.now() + 3.0 * self.config.window_s
+        while self.alive < self._expected and self.clock.now() < deadline:
+            await self.clock.sleep(0.1)
+
+    async def _tdma_window(self) -> None:
+        await self._wait_for_team()
+        while True:
+            sched = self.schedule
+            now = self.clock.now()
+            start_s, end_s = sched.next_window(self.id, now)
+            if start_s > now:
+                await self.clock.sleep_until(start_s)
+            if self.schedule is not sched:
+                continue  # re-formed while waiting: take the new slot
+            buffer_s = end_s - self.config.buffer_s
+            self._window += 1
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._drive(buffer_s), name=f"r{self.id}-drive")
+                tg.create_task(self._range_until(end_s), name=f"r{self.id}-ranging")
+            await self.clock.sleep_until(end_s)
+
+    def _target_heading(self) -> float:
+        wps = self.config.waypoints
+        p = self.pose
+        while self._waypoint < len(wps):
+            wx, wy = wps[self._waypoint]
+            if math.hypot(wx - p.x_m, wy - p.y_m) > 1.0:
+                return math.atan2(wy - p.y_m, wx - p.x_m)
+            self._waypoint += 1
+        return self.config.target_heading_rad
+
+    async def _drive(self, until_s: float) -> None:
+        """Simple drive control: follow the target direction, avoid obstacles seen by the LiDAR."""
+        base = self.devices.base
+        self.moving = True
+        try:
+            while self.clock.now() < until_s:
+                scan = self._latest_scan
+                err = self._target_heading() - self.pose.theta_rad
+                err = math.atan2(math.sin(err), math.cos(err))
+                if scan is None:
+                    v, w = 0.0, 0.0
+                else:
+                    v, w = drive_command(scan.ranges_m, scan.angles_rad, err, self.drive)
+                try:
+                    await base.set_velocity(v, w)
+                except (DeviceError, TimeoutError) as exc:
+                    self.counters.device_errors += 1
+                    log.debug("robot %d drive: %s", self.id, exc)
+                await self.clock.sleep(min(0.1, max(0.0, until_s - self.clock.now())))
+        finally:
+            try:
+                await base.stop()
+            finally:
+                self.moving = False
+
+    async def _range_until(self, end_s: float) -> None:
+        """Range to the standing robots and trilaterate, round after round, until the window ends."""
+        while self.clock.now() < end_s:
+            anchors = self._choose_anchors()
+            if len(anchors) < 3:
+                self.counters.fallbacks += 1
+                await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
+                continue
+            obs: list[tuple[Neighbour, float, float, int, float]] = []
+            for nb in anchors:
+                if self.clock.now() >= end_s:
+                    break
+                reading = await self.devices.radio.range(
+                    nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
+                )
+                if reading is None:
+                    self.counters.ranges_missing += 1
+                    continue
+                self.counters.ranges_ok += 1
+                obs.append(
+                    (nb, reading.mean_m, reading.spread_m, reading.n_samples, reading.stamp_s)
+                )
+            if obs:
+                self._apply_ranges(obs)
+
+    def _choose_anchors(self) -> list[Neighbour]:
+        cands = self.neighbours.anchors(
+            self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s
+        )
+        if len(cands) < 3:
+            return cands
+        k = 3 if self.config.estimator == "paper" else min(self.config.max_anchors, len(cands))
+        xy = np.array([c.xy for c in cands], dtype=np.float64)
+        idx = select_anchors(self.pose.xy, xy, k=k)
+        return [cands[int(i)] for i in idx]
+
+    def _apply_ranges(self, obs: Sequence[tuple[Neighbour, float, float, int, float]]) -> None:
+        anchors_xy = np.array([o[0].xy for o in obs], dtype=np.float64)
+        ranges_m = np.array([o[1] for o in obs], dtype=np.float64)
+        # The sample spread over sqrt(n) is the standard error of the mean range.
+        sigmas_m = np.array(
+            [max(o[2], 0.02) / math.sqrt(max(o[3], 1)) for o in obs], dtype=np.float64
+        )
+        anchor_cov = np.array(
+            [[[o[0].cov_xy[0], o[0].cov_xy[1]], [o[0].cov_xy[2], o[0].cov_xy[3]]] for o in obs],
+            dtype=np.float64,
+        )
+        stamp = max(o[4] for o in obs)
+        est = self.localizer.update_ranges(
+            anchors_xy, ranges_m, sigmas_m, stamp, anchor_cov=anchor_cov, moving=self.moving
+        )
+        if est.source == "fix":
+            self.counters.fixes += 1
+        else:
+            self.counters.fallbacks += 1
+        self.history.append(stamp, (est.x_m, est.y_m, est.theta_rad))
+        msg = RangesMsg(
+            robot=self.id,
+            t=stamp,
+            window=self._window,
+            obs=[RangeObs(peer=o[0].robot_id, mean_m=o[1], spread_m=o[2], n=o[3]) for o in obs],
+            x=est.x_m,
+            y=est.y_m,
+            theta=est.theta_rad,
+        )
+        self.mesh.put(self.keys.ranges(self.id), encode(msg))
+
+    # -- LiDAR (Algorithm 1 lines 9-10) -------------------------------------------------------
+    async def _lidar(self) -> None:
+        lidar = self.devices.lidar
+        tol = self.config.sync_timeout_s
+        while True:
+            try:
+                scan = await lidar.read_scan(timeout_s=None)
+            except (DeviceError, TimeoutError) as exc:
+                self.counters.device_errors += 1
+                log.debug("robot %d lidar: %s", self.id, exc)
+                await self.clock.sleep(0.5)
+                continue
+            self.counters.scans += 1
+            self._latest_scan = scan
+            pose = self.history.at(scan.stamp_s, tol)
+            if pose is None:
+                self.counters.scans_unsynced += 1
+                continue
+            if self._redundant(pose):
+                self.counters.scans_skipped_static += 1
+                continue
+            self.grid.integrate_scan(
+                pose, scan.ranges_m, scan.angles_rad, scan.max_range_m, scan.min_range_m
+            )
+            self._last_integrated = pose
+            self.counters.scans_integrated += 1
+
+    def _redundant(self, pose: tuple[float, float, float]) -> bool:
+        """A scan from where the last one was integrated adds little but moving robots' shadows."""
+        last = self._last_integrated
+        if last is None or self.moving:
+            return False
+        dth = abs(math.atan2(math.sin(pose[2] - last[2]), math.cos(pose[2] - last[2])))
+        return math.hypot(pose[0] - last[0], pose[1] - last[1]) < 0.05 and dth < 0.05
+
+    # -- RadioTransmit (Algorithm 1 line 11) --------------------------------------------------
+    def pose_msg(self) -> PoseMsg:
+        p = self.pose
+        cov = p.covariance
+        self._pose_seq += 1
+        return PoseMsg(
+            robot=self.id,
+            t=self.clock.now(),
+            x=p.x_m,
+            y=p.y_m,
+            theta=p.theta_rad,
+            cov=[float(c) for c in np.asarray(cov, dtype=np.float64).reshape(9)],
+            source=p.source,
+            n_anchors=p.n_anchors,
+            seq=self._pose_seq,
+            moving=self.moving,
+        )
+
+    async def _publish_pose(self) -> None:
+        period = 1.0 / self.config.pose_rate_hz
+        key = self.keys.pose(self.id)
+        while True:
+            self.mesh.put(key, encode(self.pose_msg()))
+            self.counters.poses_sent += 1
+            await self.clock.sleep(period)
+
+    def tile_msg(self, tkey: tuple[int, int]) -> TileMsg:
+        return TileMsg(
+            robot=self.id,
+            tx=tkey[0],
+            ty=tkey[1],
+            version=self.grid.version(tkey),
+            resolution_m=self.grid.config.resolution_m,
+            tile_cells=self.grid.config.tile_cells,
+            data=self.grid.encode_tile(tkey),
+            t=self.clock.now(),
+        )
+
+    async def _publish_map(self) -> None:
+        period = 1.0 / self.config.map_rate_hz
+        while True:
+            await self.clock.sleep(period)
+            for tkey in sorted(self.grid.pop_dirty()):
+                self.mesh.put(self.keys.tile(self.id, *tkey), encode(self.tile_msg(tkey)))
+                self.counters.tiles_sent += 1
+
+    async def _map_queryable(self) -> None:
+        async def handle(query: Query) -> list[tuple[str, bytes]]:
+            self.counters.queries_served += 1
+            have: dict[str, int] = {}
+            if query.payload:
+                try:
+                    req = decode(self.keys.map_query(self.id), query.payload, self.keys)
+                except WireError as exc:
+                    self.drops.count(exc)
+                    return []
+                if isinstance(req, TileRequest):
+                    have = req.have
+            out = []
+            for tkey in sorted(self.grid.tiles):
+                if self.grid.version(tkey) > have.get(f"{tkey[0]}_{tkey[1]}", -1):
+                    out.append((self.keys.tile(self.id, *tkey), encode(self.tile_msg(tkey))))
+            return out
+
+        async with self.mesh.serve(self.keys.map_query(self.id), handle):
+            await asyncio.Event().wait()

@@ -1,0 +1,187 @@
+"""The ``teamd`` command line: thin, it loads settings, configures logging and runs a daemon.
+
+Known errors (``TeamdError``) print one line and exit 1 so systemd's ``Restart=on-failure``
+behaves; SIGTERM cancels the main task so cleanup (motors stopped, sessions closed) runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import sys
+from collections.abc import Coroutine
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import typer
+
+from teamd.errors import TeamdError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="TEAM: trilateration for exploration and mapping with robot teams over Zenoh.",
+)
+map_app = typer.Typer(no_args_is_help=True, help="Map files: convert between formats.")
+app.add_typer(map_app, name="map")
+
+log = logging.getLogger("teamd")
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * verbose
+    # Under systemd journald stamps the time, so plain lines.
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    if sys.stderr.isatty():
+        fmt = "%(asctime)s " + fmt
+    logging.basicConfig(level=max(level, logging.DEBUG), format=fmt, stream=sys.stderr)
+
+
+def _run(coro: Coroutine[Any, Any, int | None]) -> int:
+    """Run ``coro`` with SIGTERM/SIGINT cancelling it, so that cleanup code runs."""
+
+    async def main() -> int | None:
+        task = asyncio.current_task()
+        assert task is not None
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, task.cancel)
+        try:
+            return await coro
+        except asyncio.CancelledError:
+            log.info("stopped by signal")
+            return 0
+
+    try:
+        rc = asyncio.run(main())
+    except TeamdError as exc:
+        typer.echo(f"teamd: error: {exc}", err=True)
+        return 1
+    return int(rc or 0)
+
+
+Verbose = Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output.")]
+
+
+@app.command()
+def sim(
+    world: Annotated[str, typer.Option(help="corridor, ymaze, lavatube, or a scenario .toml")] = (
+        "lavatube"
+    ),
+    robots: Annotated[int, typer.Option(min=1, help="Number of robots.")] = 4,
+    duration: Annotated[
+        float, typer.Option(help="Simulated seconds (default: the scenario's, 1500 s)")
+    ] = 0.0,
+    speedup: Annotated[float, typer.Option(min=0.1, help="Simulated seconds per real second.")] = (
+        20.0
+    ),
+    mode: Annotated[str, typer.Option(help="tdma or concurrent")] = "tdma",
+    estimator: Annotated[str, typer.Option(help="paper, fix or ekf")] = "ekf",
+    lidar_hz: Annotated[float, typer.Option(help="LiDAR rate in Hz (paper: 5, throttled 0.1)")] = (
+        5.0
+    ),
+    seed: Annotated[int, typer.Option(help="Seed of the world and the sensor noise.")] = 0,
+    out: Annotated[Path, typer.Option(help="Output directory.")] = Path("teamd-out"),
+    hil: Annotated[
+        int, typer.Option(help="Robots whose agents use the real drivers over emulated ptys.")
+    ] = 0,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    verbose: Verbose = 0,
+) -> None:
+    """Run the simulated mission: N agents and a sink on loopback Zenoh, one process."""
+    from teamd.mission import MissionSettings, run_mission
+
+    _setup_logging(verbose)
+    if mode not in ("tdma", "concurrent"):
+        raise typer.BadParameter(f"mode must be tdma or concurrent, not {mode!r}")
+    m: Literal["tdma", "concurrent"] = "tdma" if mode == "tdma" else "concurrent"
+    settings = MissionSettings(
+        world=world,
+        robots=robots,
+        duration_s=duration or None,
+        speedup=speedup,
+        mode=m,
+        estimator=estimator,  # type: ignore[arg-type]
+        lidar_rate_hz=lidar_hz,
+        seed=seed,
+        out_dir=out,
+        hil_robots=hil,
+        progress=progress,
+    )
+    raise typer.Exit(_run(run_mission(settings)))
+
+
+@app.command()
+def agent(
+    config: Annotated[Path, typer.Option("--config", "-c", help="The robot's TOML config.")],
+    verbose: Verbose = 0,
+) -> None:
+    """Run one robot's daemon (as the systemd service does)."""
+    from teamd.config import load_agent_config
+    from teamd.daemon import run_agent_daemon
+
+    _setup_logging(verbose)
+    try:
+        cfg = load_agent_config(config)
+    except TeamdError as exc:
+        typer.echo(f"teamd: error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    raise typer.Exit(_run(run_agent_daemon(cfg)))
+
+
+@app.command()
+def sink(
+    config: Annotated[Path, typer.Option("--config", "-c", help="The sink's TOML config.")],
+    verbose: Verbose = 0,
+) -> None:
+    """Run the data sink daemon: merge the team's maps."""
+    from teamd.config import load_sink_config
+    from teamd.daemon import run_sink_daemon
+
+    _setup_logging(verbose)
+    try:
+        cfg = load_sink_config(config)
+    except TeamdError as exc:
+        typer.echo(f"teamd: error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    raise typer.Exit(_run(run_sink_daemon(cfg)))
+
+
+@app.command()
+def status(
+    connect: Annotated[
+        list[str], typer.Option(help="Zenoh endpoint(s) of a team node, e.g. tcp/127.0.0.1:7447")
+    ],
+    team: Annotated[str, typer.Option(help="Team name.")] = "team",
+    timeout: Annotated[float, typer.Option(help="Seconds to listen.")] = 3.0,
+    verbose: Verbose = 0,
+) -> None:
+    """Show a live team as seen over Zenoh."""
+    from teamd.daemon import show_status
+
+    _setup_logging(verbose)
+    raise typer.Exit(_run(show_status(connect, team, timeout)))
+
+
+@map_app.command("export")
+def map_export(
+    src: Annotated[Path, typer.Argument(help="A map: .yaml (map_server) or a sink state dir.")],
+    dst: Annotated[Path, typer.Argument(help="Output: .yaml (map_server) or .png")],
+) -> None:
+    """Convert a map between the map_server format, a sink's state directory and PNG."""
+    from teamd.daemon import export_map
+
+    try:
+        export_map(src, dst)
+    except TeamdError as exc:
+        typer.echo(f"teamd: error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""Settings of the daemons, loaded from TOML files.
+
+Every model forbids unknown keys: a typo in a config file is an error naming the file, the key
+and the reason, never silently ignored. ``load_agent_config`` and ``load_sink_config`` are what
+``teamd agent --config`` and ``teamd sink --config`` call.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from teamd.errors import ConfigError
+from teamd.mesh import MeshSettings
+
+__all__ = [
+    "AgentConfig",
+    "HardwareDevices",
+    "SimDevices",
+    "SinkConfig",
+    "load_agent_config",
+    "load_sink_config",
+]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class HardwareDevices(_Strict):
+    """The TurtleBot3 Burger's devices on serial ports (udev names from deploy/99-teamd.rules)."""
+
+    kind: Literal["hardware"] = "hardware"
+    pozyx_port: str | None = "/dev/pozyx"  # None: find by USB vendor id 0483
+    lidar_port: str = "/dev/lds"
+    lidar_model: Literal["lds01", "lds02"] = "lds01"
+    opencr_port: str = "/dev/opencr"
+
+
+class SimDevices(_Strict):
+    """Simulated devices (the agent code is the same; only this block differs)."""
+
+    kind: Literal["sim"] = "sim"
+    world: str = "lavatube"
+    seed: int = 0
+
+
+class AgentConfig(_Strict):
+    """One robot's daemon: ``teamd agent --config robot0.toml``."""
+
+    robot_id: Annotated[int, Field(ge=0, le=65535)]
+    team: str = "team"
+    mode: Literal["tdma", "concurrent"] = "tdma"
+    window_s: Annotated[float, Field(gt=0)] = 5.0
+    buffer_s: Annotated[float, Field(ge=0)] = 0.3
+    estimator: Literal["paper", "fix", "ekf"] = "ekf"
+    ranging_samples: Annotated[int, Field(ge=1, le=100)] = 10
+    sync_timeout_s: Annotated[float, Field(gt=0)] = 0.1
+    pose_rate_hz: Annotated[float, Field(gt=0)] = 10.0
+    map_rate_hz: Annotated[float, Field(gt=0)] = 1.0
+    odom_rate_hz: Annotated[float, Field(gt=0)] = 20.0
+    max_anchors: Annotated[int, Field(ge=3)] = 6
+    anchor_max_age_s: Annotated[float, Field(gt=0)] = 2.0
+    # Known initial pose in the team frame (x_m, y_m, theta_rad); None: the frame comes from
+    # pairwise ranges (paper §III-A).
+    initial_pose: tuple[float, float, float] | None = None
+    target_heading_rad: float = 0.0
+    waypoints: tuple[tuple[float, float], ...] = ()
+    team_members: tuple[int, ...] = ()
+    grid_resolution_m: Annotated[float, Field(gt=0)] = 0.05
+    state_dir: Path | None = None
+    mesh: MeshSettings = Field(default_factory=MeshSettings)
+    devices: HardwareDevices | SimDevices = Field(
+        default_factory=HardwareDevices, discriminator="kind"
+    )
+
+    @field_validator("initial_pose")
+    @classmethod
+    def _finite_pose(
+        cls, v: tuple[float, float, float] | None
+    ) -> tuple[float, float, float] | None:
+        if v is not None and not all(math.isfinite(c) for c in v):
+            raise ValueError("initial_pose must be finite")
+        return v
+
+    @field_validator("team")
+    @classmethod
+    def _team_name(cls, v: str) -> str:
+        if not v or not all(c.isalnum() or c in "-_" for c in v):
+            raise ValueError("team must be letters, digits, '-' or '_'")
+        return v
+
+
+class SinkConfig(_Strict):
+    """The data sink's daemon: ``teamd sink --config sink.toml``."""
+
+    team: str = "team"
+    out_dir: Path = Path("teamd-out")
+    state_dir: Path | None = None
+    write_period_s: Annotated[float, Field(gt=0)] = 5.0
+    status_period_s: Annotated[float, Field(gt=0)] = 1.0
+    grid_resolution_m: Annotated[float, Field(gt=0)] = 0.05
+    mesh: MeshSettings = Field(default_factory=MeshSettings)
+
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _load(path: Path, model: type[_M]) -> _M:
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: config file not found") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config file: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '<top>'}: {err['msg']}"
+            for err in exc.errors()
+        )
+        raise ConfigError(f"{path}: {problems}") from exc
+
+
+def load_agent_config(path: Path) -> AgentConfig:
+    return _load(path, AgentConfig)
+
+
+def load_sink_config(path: Path) -> SinkConfig:
+    return _load(path, SinkConfig)
