@@ -10,6 +10,7 @@ walls and some exceed the max range, plus a worst case where every beam runs to 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -23,22 +24,35 @@ ROOM = (0.0, 0.0, 6.0, 4.0)  # x0, y0, x1, y1 m
 
 
 def room_ranges(pose: tuple[float, float, float], rng: np.random.Generator) -> np.ndarray:
-    """Distances from ``pose`` to the room's walls along every beam (exact ray/box exit)."""
+    """Distances from ``pose`` to the walls of its room along every beam (ray/box exit).
+
+    The world is an office of 6 m × 4 m rooms tiling the plane; a pose sees its own room.
+    """
     x, y, theta = pose
+    w, h = ROOM[2] - ROOM[0], ROOM[3] - ROOM[1]
+    x0, y0 = np.floor(x / w) * w, np.floor(y / h) * h
     phi = theta + ANGLES
     c, s = np.cos(phi), np.sin(phi)
     with np.errstate(divide="ignore"):
-        tx = np.where(c > 0, (ROOM[2] - x) / c, (ROOM[0] - x) / c)
-        ty = np.where(s > 0, (ROOM[3] - y) / s, (ROOM[1] - y) / s)
+        tx = np.where(c > 0, (x0 + w - x) / c, (x0 - x) / c)
+        ty = np.where(s > 0, (y0 + h - y) / s, (y0 - y) / s)
     return np.minimum(tx, ty) + rng.normal(0.0, 0.01, ANGLES.size)
 
 
+_cpu: list[float] = []
+
+
 def timed(fn: Callable[[], object], repeats: int) -> list[float]:
+    """Wall-clock seconds per call; the process CPU seconds per call go to ``_cpu``, which
+    on a machine shared with other jobs is the fairer figure."""
     out = []
+    _cpu.clear()
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
+        _cpu.append(time.process_time() - c0)
     return out
 
 
@@ -47,7 +61,8 @@ def report(name: str, seconds: list[float], unit: float = 1e3, label: str = "ms"
     p90 = s[int(0.9 * (len(s) - 1))]
     print(
         f"{name:44s} median {statistics.median(s) * unit:8.3f} {label}   "
-        f"p90 {p90 * unit:8.3f} {label}   min {s[0] * unit:8.3f} {label}   n={len(s)}"
+        f"p90 {p90 * unit:8.3f} {label}   min {s[0] * unit:8.3f} {label}   "
+        f"cpu median {statistics.median(_cpu) * unit:8.3f} {label}   n={len(s)}"
     )
 
 
@@ -90,9 +105,9 @@ def bench_tiles(repeats: int) -> None:
     robots: dict[str, OccupancyGrid] = {}
     for r in range(4):
         grid = OccupancyGrid()
-        for _ in range(400):
+        for _ in range(1500):
             pose = (float(rng.uniform(-15, 15)), float(rng.uniform(-15, 15)), 0.0)
-            grid.integrate_scan(pose, rng.uniform(0.3, 4.0, 360), ANGLES, 3.5, 0.12)
+            grid.integrate_scan(pose, room_ranges(pose, rng), ANGLES, 3.5, 0.12)
         robots[f"robot{r}"] = grid
     msgs = [
         (name, key, grid.version(key), grid.encode_tile(key))
@@ -137,6 +152,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=1000)
     args = parser.parse_args()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, numpy {np.__version__}")
     bench_scans(args.repeats)
     bench_tiles(args.repeats)
 

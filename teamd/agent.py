@@ -144,6 +144,16 @@ class PoseHistory:
         return self._p[best] if abs(ts[best] - t_s) <= tolerance_s else None
 
 
+@dataclass(frozen=True, slots=True)
+class _Obs:
+    nb: Neighbour
+    mean_m: float
+    spread_m: float
+    n: int
+    t_mid_s: float
+    stamp_s: float
+
+
 @dataclass
 class AgentCounters:
     fixes: int = 0
@@ -361,17 +371,30 @@ class Agent:
                 self.moving = False
 
     async def _range_until(self, end_s: float) -> None:
-        """Range to the standing robots and trilaterate, round after round, until the window ends."""
+        """Range to the standing robots and trilaterate, round after round, until the window ends.
+
+        The paper's estimator trilaterates each round of ranges as measured, although the robot
+        moved while they were taken (UWBRange takes 0.5 s per anchor). The other estimators
+        first bring every range to one instant with the odometry displacement since the middle
+        of its sampling (first order: r(t1) = r(t0) + u·(p(t1) - p(t0)), u the unit vector from
+        the anchor), and the EKF applies each range as soon as it arrives.
+        """
+        per_reading = self.config.estimator == "ekf"
         while self.clock.now() < end_s:
             anchors = self._choose_anchors()
-            if len(anchors) < 3:
+            if len(anchors) < 3 and not per_reading:
                 self.counters.fallbacks += 1
                 await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
                 continue
-            obs: list[tuple[Neighbour, float, float, int, float]] = []
+            if not anchors:
+                self.counters.fallbacks += 1
+                await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
+                continue
+            obs: list[_Obs] = []
             for nb in anchors:
                 if self.clock.now() >= end_s:
                     break
+                t_start = self.devices.radio.now_s()
                 reading = await self.devices.radio.range(
                     nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
                 )
@@ -379,9 +402,12 @@ class Agent:
                     self.counters.ranges_missing += 1
                     continue
                 self.counters.ranges_ok += 1
-                obs.append(
-                    (nb, reading.mean_m, reading.spread_m, reading.n_samples, reading.stamp_s)
-                )
+                o = _Obs(nb, reading.mean_m, reading.spread_m, reading.n_samples,
+                         0.5 * (t_start + reading.stamp_s), reading.stamp_s)  # fmt: skip
+                if per_reading:
+                    self._apply_ranges([o])
+                else:
+                    obs.append(o)
             if obs:
                 self._apply_ranges(obs)
 
@@ -389,25 +415,40 @@ class Agent:
         cands = self.neighbours.anchors(
             self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s
         )
-        if len(cands) < 3:
+        if len(cands) <= 3:
             return cands
         k = 3 if self.config.estimator == "paper" else min(self.config.max_anchors, len(cands))
         xy = np.array([c.xy for c in cands], dtype=np.float64)
         idx = select_anchors(self.pose.xy, xy, k=k)
         return [cands[int(i)] for i in idx]
 
-    def _apply_ranges(self, obs: Sequence[tuple[Neighbour, float, float, int, float]]) -> None:
-        anchors_xy = np.array([o[0].xy for o in obs], dtype=np.float64)
-        ranges_m = np.array([o[1] for o in obs], dtype=np.float64)
+    def _compensated(self, o: _Obs, t_to: float) -> float:
+        """The range ``o`` as it would read at ``t_to``, from the odometry-driven pose history."""
+        if self.config.estimator == "paper":
+            return o.mean_m
+        p0 = self.history.at(o.t_mid_s, 0.25)
+        p1 = self.history.at(t_to, 0.25)
+        if p0 is None or p1 is None:
+            return o.mean_m
+        ax, ay = o.nb.xy
+        dx, dy = p1[0] - ax, p1[1] - ay
+        d = math.hypot(dx, dy)
+        if d < 1e-6:
+            return o.mean_m
+        return max(0.0, o.mean_m + (dx * (p1[0] - p0[0]) + dy * (p1[1] - p0[1])) / d)
+
+    def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
+        stamp = max(o.stamp_s for o in obs)
+        anchors_xy = np.array([o.nb.xy for o in obs], dtype=np.float64)
+        ranges_m = np.array([self._compensated(o, stamp) for o in obs], dtype=np.float64)
         # The sample spread over sqrt(n) is the standard error of the mean range.
         sigmas_m = np.array(
-            [max(o[2], 0.02) / math.sqrt(max(o[3], 1)) for o in obs], dtype=np.float64
+            [max(o.spread_m, 0.02) / math.sqrt(max(o.n, 1)) for o in obs], dtype=np.float64
         )
         anchor_cov = np.array(
-            [[[o[0].cov_xy[0], o[0].cov_xy[1]], [o[0].cov_xy[2], o[0].cov_xy[3]]] for o in obs],
+            [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],
             dtype=np.float64,
         )
-        stamp = max(o[4] for o in obs)
         est = self.localizer.update_ranges(
             anchors_xy, ranges_m, sigmas_m, stamp, anchor_cov=anchor_cov, moving=self.moving
         )
@@ -420,10 +461,14 @@ class Agent:
             robot=self.id,
             t=stamp,
             window=self._window,
-            obs=[RangeObs(peer=o[0].robot_id, mean_m=o[1], spread_m=o[2], n=o[3]) for o in obs],
+            anchors=tuple(
+                RangeObs(peer=o.nb.robot_id, mean_m=o.mean_m, spread_m=o.spread_m, n=o.n)
+                for o in obs
+            ),
             x=est.x_m,
             y=est.y_m,
             theta=est.theta_rad,
+            cov=[float(c) for c in np.asarray(est.covariance, dtype=np.float64).reshape(9)],
         )
         self.mesh.put(self.keys.ranges(self.id), encode(msg))
 

@@ -102,7 +102,7 @@ def sim(
         duration_s=duration or None,
         speedup=speedup,
         mode=m,
-        estimator=estimator,  # type: ignore[arg-type]
+        estimator=estimator,
         lidar_rate_hz=lidar_hz,
         seed=seed,
         out_dir=out,

@@ -1,4 +1,4 @@
-"""The paper's "simple drive control" (§III-C): follow a target direction, avoid what the LiDAR sees.
+"""The paper's "simple drive control" (§III-C): follow a target direction, avoid obstacles.
 
 Pure: one LiDAR scan and a heading error in, one twist ``(v_mps, w_radps)`` out. No state, no
 clock, no devices, so real robots and the simulator run the same code and tests use hand-made
@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-__all__ = ["DriveParams", "corridor_clearance", "drive_command", "wrap_angle"]
+__all__ = ["DriveParams", "corridor_clearance", "drive_command", "drive_commands", "wrap_angle"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -163,3 +163,51 @@ def _best_free_direction(
     # scan (the controller keeps no state to hold it otherwise).
     cost = np.where(clear, np.abs(offsets) + 1e-9 * (offsets < 0), np.inf)
     return float(candidates[int(np.argmin(cost))])
+
+
+def drive_commands(
+    scan_ranges_m: npt.ArrayLike,
+    scan_angles_rad: npt.ArrayLike,
+    heading_errors_rad: npt.ArrayLike,
+    params: DriveParams | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`drive_command` for ``b`` robots at once: ranges (b, n), angles (n,) or (b, n).
+
+    Returns ``(v_mps, w_radps)``, each (b,), equal to the one-robot results (to rounding).
+    The common case, a clear way toward the target, is done for all robots together; robots
+    whose target direction is blocked take the one-robot path.
+    """
+    p = params if params is not None else DriveParams()
+    ranges = np.asarray(scan_ranges_m, dtype=np.float64)
+    if ranges.ndim != 2:
+        raise ValueError(f"scan ranges must be (robots, beams), got shape {ranges.shape}")
+    angles = np.broadcast_to(np.asarray(scan_angles_rad, dtype=np.float64), ranges.shape)
+    errors = np.asarray(heading_errors_rad, dtype=np.float64).reshape(-1)
+    if errors.shape[0] != ranges.shape[0]:
+        raise ValueError(f"{ranges.shape[0]} scans but {errors.shape[0]} heading errors")
+    if not np.isfinite(errors).all():
+        raise ValueError("heading errors must be finite")
+    target = (errors + math.pi) % (2.0 * math.pi) - math.pi
+    lookahead_m = max(p.slow_distance_m, p.safety_distance_m) + p.robot_radius_m
+    near = (ranges >= p.min_valid_range_m) & (ranges <= lookahead_m) & np.isfinite(angles)
+    r = np.where(near, ranges, 0.0)
+    x = r * np.cos(angles)
+    y = r * np.sin(angles)
+    half_width = p.robot_radius_m + p.side_margin_m
+    c = np.cos(target)[:, None]
+    s = np.sin(target)[:, None]
+    along_t = c * x + s * y
+    across_t = -s * x + c * y
+    free_t = np.where(near & (along_t > 0.0) & (np.abs(across_t) < half_width), along_t, np.inf)
+    free_0 = np.where(near & (x > 0.0) & (np.abs(y) < half_width), x, np.inf)
+    target_free_m = free_t.min(axis=1) - p.robot_radius_m
+    front_free_m = free_0.min(axis=1) - p.robot_radius_m
+
+    w_limit = p.max_w_radps
+    w = np.clip(p.heading_gain_per_s * target, -w_limit, w_limit)
+    span = p.slow_distance_m - p.stop_distance_m
+    speed_frac = np.clip((front_free_m - p.stop_distance_m) / span, 0.0, 1.0)
+    v = p.max_v_mps * speed_frac * np.maximum(np.cos(target), 0.0)
+    for b in np.flatnonzero(target_free_m < p.safety_distance_m):
+        v[b], w[b] = drive_command(ranges[b], angles[b], float(errors[b]), p)
+    return v, w

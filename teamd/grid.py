@@ -325,48 +325,53 @@ def trace_scan(
     offset = -rmin * width - cmin
     codes = np.zeros(height * width, dtype=np.uint8)
     codes[offset] = CODE_FREE  # the start cell
-    codes[_crossings(u0, v0, du, dv, col1, 1, width, offset)] = CODE_FREE
-    codes[_crossings(v0, u0, dv, du, row1, width, 1, offset)] = CODE_FREE
+    codes[_crossings(u0, v0, du, dv, col1, row1, width, offset)] = CODE_FREE
     # Written last, so a cell that is one beam's endpoint is occupied even if others crossed it.
     codes[row1[hit_used] * width + col1[hit_used] + offset] = CODE_OCCUPIED
     return ScanCells((ci0 + cmin, cj0 + rmin), codes.reshape(height, width), counts)
 
 
 def _crossings(
-    a0: float,
-    b0: float,
-    da: FloatArray,
-    db: FloatArray,
-    end_index: npt.NDArray[np.int64],
-    stride_a: int,
-    stride_b: int,
+    u0: float,
+    v0: float,
+    du: FloatArray,
+    dv: FloatArray,
+    col1: npt.NDArray[np.int64],
+    row1: npt.NDArray[np.int64],
+    width: int,
     offset: int,
 ) -> npt.NDArray[np.intp]:
-    """Flat window indices of the cells entered at every crossing of the lines ``a = k`` by
-    segments from ``(a0, b0)`` (start cell 0 along ``a``) with displacements ``(da, db)``.
+    """Flat window indices of the cells entered at every grid-line crossing of every beam.
 
-    The k-th crossing (k = 1 .. |end|) of a beam lies ``k - a0`` (going +a) or ``k - 1 + a0``
-    (going -a) from the start along ``a``, enters cell ``±k`` along ``a`` and cell
-    ``floor(b)`` along ``b``. Cell ``(ia, ib)`` is window element
-    ``ia * stride_a + ib * stride_b + offset``. All beams are concatenated (ragged), so the work
-    is one numpy pass over the crossings, not over beams times the longest beam.
+    Beams start at ``(u0, v0)`` in cell units (start cell (0, 0)) and end at ``(u0 + du,
+    v0 + dv)`` in cells ``(col1, row1)``. Along one axis ``a`` (the other is ``b``), the k-th
+    crossing (k = 1 .. |end|) lies ``k - a0`` (going +a) or ``k - 1 + a0`` (going -a) from the
+    start, enters cell ``±k`` along ``a`` and ``floor(b)`` along ``b`` there. Vertical-line
+    crossings of all beams, then horizontal-line ones, are concatenated (ragged), so the work
+    is one numpy pass over all crossings, not beams times the longest beam. Cell (c, r) is
+    window element ``r * width + c + offset``.
     """
-    n_cross = np.abs(end_index)
+    n_cross = np.concatenate([np.abs(col1), np.abs(row1)])
     total = int(n_cross.sum())
     if total == 0:
         return np.zeros(0, dtype=np.intp)
-    sign = np.sign(end_index).astype(np.float64)
-    moving = n_cross > 0
-    slope = np.divide(db, np.abs(da), out=np.zeros_like(db), where=moving)  # db per unit |da|
-    to_first_line = np.where(sign > 0, a0, 1.0 - a0)
-    b_start = b0 - to_first_line * slope
+    n_vertical = int(n_cross[: col1.size].sum())
+    da = np.concatenate([du, dv])
+    db = np.concatenate([dv, du])
+    a0 = np.concatenate([np.full(col1.size, u0), np.full(row1.size, v0)])
+    b0 = np.concatenate([np.full(col1.size, v0), np.full(row1.size, u0)])
+    forward = da > 0
+    slope = np.divide(db, np.abs(da), out=np.zeros_like(db), where=n_cross > 0)
+    b_start = b0 - np.where(forward, a0, 1.0 - a0) * slope  # b where the a-line k = 0 is
+    step_a = np.where(forward, 1.0, -1.0)
+    step_a[col1.size :] *= width
     first = (np.cumsum(n_cross) - n_cross).astype(np.float64)
     k = np.arange(1.0, total + 1.0) - np.repeat(first, n_cross)
     flat = np.repeat(slope, n_cross) * k
     flat += np.repeat(b_start, n_cross)
     np.floor(flat, out=flat)
-    flat *= stride_b
-    flat += np.repeat(sign * stride_a, n_cross) * k
+    flat[:n_vertical] *= width  # b is the row for vertical-line crossings
+    flat += np.repeat(step_a, n_cross) * k
     flat += offset
     index: npt.NDArray[np.intp] = flat.astype(np.intp)
     return index
@@ -393,11 +398,12 @@ def encode_tile(log_odds: LogOddsArray, step_exponent: int = 4) -> bytes:
     return header + zlib.compress(units.tobytes(), _ZLIB_LEVEL)
 
 
-def decode_tile_units(data: bytes, tile_cells: int = 64) -> tuple[npt.NDArray[np.int8], int]:
+def decode_tile_units(
+    data: bytes | bytearray | memoryview, tile_cells: int = 64
+) -> tuple[npt.NDArray[np.int8], int]:
     """The int8 lattice units (T, T) and step exponent of tile bytes; see :func:`decode_tile`."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise WireError(f"tile payload must be bytes, got {type(data).__name__}")
-    data = bytes(data)
     n_cells = tile_cells * tile_cells
     # Deflate never expands by more than ~0.03 % plus a few bytes; anything larger is not ours.
     limit = _TILE_HEADER.size + n_cells + n_cells // 1000 + 64
@@ -416,7 +422,8 @@ def decode_tile_units(data: bytes, tile_cells: int = 64) -> tuple[npt.NDArray[np
         raise WireError(f"tile log-odds step exponent {exponent} out of range 0..15")
     inflater = zlib.decompressobj()
     try:
-        raw = inflater.decompress(data[_TILE_HEADER.size :], n_cells + 1)
+        # max_length bounds the output, so a deflate bomb costs at most one tile of memory.
+        raw = inflater.decompress(memoryview(data)[_TILE_HEADER.size :], n_cells + 1)
     except zlib.error as exc:
         raise WireError(f"tile payload corrupt: {exc}") from exc
     if len(raw) != n_cells or not inflater.eof or inflater.unused_data:
@@ -424,10 +431,9 @@ def decode_tile_units(data: bytes, tile_cells: int = 64) -> tuple[npt.NDArray[np
             f"tile payload corrupt: inflated to {len(raw)} bytes (want {n_cells}), "
             f"complete={inflater.eof}, trailing={len(inflater.unused_data)}"
         )
-    units = np.frombuffer(raw, dtype=np.int8).reshape(tile_cells, tile_cells)
-    if np.any(units == -128):
+    if b"\x80" in raw:
         raise WireError("tile payload holds -128, outside the symmetric int8 lattice")
-    return units, exponent
+    return np.frombuffer(raw, dtype=np.int8).reshape(tile_cells, tile_cells), exponent
 
 
 def decode_tile(data: bytes, tile_cells: int = 64) -> LogOddsArray:
@@ -942,8 +948,6 @@ class MergedGrid:
         self._sum: dict[TileKey, npt.NDArray[np.int32]] = {}
         self._fused_version: dict[TileKey, int] = {}
         self._dirty: set[TileKey] = set()
-        t = self._config.tile_cells
-        self._zero = np.zeros((t, t), dtype=np.int8)
 
     @property
     def config(self) -> GridConfig:
@@ -966,22 +970,22 @@ class MergedGrid:
             return False
         units = self._units(data)
         self._held.setdefault(robot, {})[key] = (version, units)
-        previous = self._zero if old is None else old[1]
-        if not np.array_equal(previous, units):
-            total = self._sum.get(key)
-            if total is None:
-                total = np.zeros(units.shape, dtype=np.int32)
-                self._sum[key] = total
-            total += units
-            total -= previous
-            self._fused_version[key] = self._fused_version.get(key, 0) + 1
-            self._dirty.add(key)
+        if old is not None and old[1].tobytes() == units.tobytes():
+            return True  # a new version with the same content: the fused map is unchanged
+        total = self._sum.get(key)
+        if total is None:
+            total = self._sum[key] = np.zeros(units.shape, dtype=np.int32)
+        total += units
+        if old is not None:
+            total -= old[1]
+        self._fused_version[key] = self._fused_version.get(key, 0) + 1
+        self._dirty.add(key)
         return True
 
     def _units(self, data: bytes | npt.ArrayLike) -> npt.NDArray[np.int8]:
         cfg = self._config
         if isinstance(data, bytes | bytearray | memoryview):
-            units, exponent = decode_tile_units(bytes(data), cfg.tile_cells)
+            units, exponent = decode_tile_units(data, cfg.tile_cells)
             if exponent != cfg.step_exponent:
                 raise WireError(
                     f"tile log-odds step 2**-{exponent} differs from this grid's "

@@ -56,6 +56,7 @@ AMBIGUITY_CHI2 = 9.0
 """Twins whose weighted residual sums differ by less than this (3σ) are indistinguishable."""
 
 _MAX_ITER = 20
+_BATCH_CHUNK = 8192
 _Z99 = 2.3263478740408408  # standard normal 99 % quantile
 
 
@@ -455,8 +456,90 @@ def _gn2(
 # --------------------------------------------------------------------------------------------
 
 
+def _sums2(
+    ax: FloatArray, ay: FloatArray, r: FloatArray, w: FloatArray, x: FloatArray, y: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """2-D component form of :func:`_fisher_nd`: (F11, F12, F22, g1, g2, χ²), each (n,)."""
+    dx = x[:, None] - ax
+    dy = y[:, None] - ay
+    d2 = dx * dx + dy * dy
+    dist = np.sqrt(d2)
+    e = r - dist
+    we = w * e
+    chi2 = np.einsum("nk,nk->n", we, e)
+    inv = np.divide(1.0, dist, out=np.zeros_like(dist), where=dist > 1e-12)
+    t = w * inv * inv
+    tx = t * dx
+    f11 = np.einsum("nk,nk->n", tx, dx)
+    f12 = np.einsum("nk,nk->n", tx, dy)
+    f22 = np.einsum("nk,nk->n", t * dy, dy)
+    g = we * inv
+    return f11, f12, f22, np.einsum("nk,nk->n", g, dx), np.einsum("nk,nk->n", g, dy), chi2
+
+
+def _stack2(f11: FloatArray, f12: FloatArray, f22: FloatArray) -> FloatArray:
+    return np.stack((np.stack((f11, f12), -1), np.stack((f12, f22), -1)), -2)
+
+
+def _gn2_batch(
+    A: FloatArray, r: FloatArray, w: FloatArray, X: FloatArray, iterations: int
+) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
+    """2-D :func:`_gn_nd` on component arrays with closed-form 2×2 solves."""
+    ax, ay = A[..., 0], A[..., 1]
+    x, y = X[:, 0].copy(), X[:, 1].copy()
+    cap = np.max(r, axis=-1) + 1.0
+    for _ in range(iterations):
+        f11, f12, f22, g1, g2, _ = _sums2(ax, ay, r, w, x, y)
+        lam = 1e-9 * (f11 + f22) + 1e-12
+        t11, t22 = f11 + lam, f22 + lam
+        det = t11 * t22 - f12 * f12
+        sx = (t22 * g1 - f12 * g2) / det
+        sy = (t11 * g2 - f12 * g1) / det
+        norm = np.sqrt(sx * sx + sy * sy)
+        f = np.minimum(1.0, cap / np.maximum(norm, 1e-300))
+        x += f * sx
+        y += f * sy
+    f11, f12, f22, _, _, chi2 = _sums2(ax, ay, r, w, x, y)
+    ok = f11 * f22 - f12 * f12 > 1e-12 * (f11 + f22) ** 2
+    return np.stack((x, y), -1), _stack2(f11, f12, f22), chi2, ok
+
+
+def _linear2_batch(A: FloatArray, r: FloatArray, w: FloatArray) -> tuple[FloatArray, BoolArray]:
+    """2-D :func:`_linear_nd` on component arrays."""
+    ax, ay = A[..., 0], A[..., 1]
+    live = w > 0
+    v = np.divide(
+        w,
+        r * r + np.divide(1.0, w, out=np.ones_like(w), where=live),
+        where=live,
+        out=np.zeros_like(w),
+    )
+    sv = v.sum(-1)
+    sv_safe = np.where(sv > 0, sv, 1.0)
+    mx = np.einsum("nk,nk->n", v, ax) / sv_safe
+    my = np.einsum("nk,nk->n", v, ay) / sv_safe
+    cx = ax - mx[:, None]
+    cy = ay - my[:, None]
+    vcx = v * cx
+    vcy = v * cy
+    g = cx * cx + cy * cy - r * r
+    s11 = np.einsum("nk,nk->n", vcx, cx)
+    s12 = np.einsum("nk,nk->n", vcx, cy)
+    s22 = np.einsum("nk,nk->n", vcy, cy)
+    b1 = 0.5 * np.einsum("nk,nk->n", vcx, g)
+    b2 = 0.5 * np.einsum("nk,nk->n", vcy, g)
+    det = s11 * s22 - s12 * s12
+    ok = (det > 1e-12 * (s11 + s22) ** 2) & (sv > 0)
+    det = np.where(ok, det, 1.0)
+    x = mx + np.where(ok, (s22 * b1 - s12 * b2) / det, 0.0)
+    y = my + np.where(ok, (s11 * b2 - s12 * b1) / det, 0.0)
+    return np.stack((x, y), -1), ok
+
+
 def _linear_nd(A: FloatArray, r: FloatArray, w: FloatArray) -> tuple[FloatArray, BoolArray]:
     """Closed-form linearised least squares per row (the ‖p‖² term eliminated by centring)."""
+    if A.shape[-1] == 2:
+        return _linear2_batch(A, r, w)
     s2 = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), 0.0)
     v = np.where(w > 0, w / (r * r + np.where(w > 0, s2, 1.0)), 0.0)
     sv = v.sum(-1)
@@ -474,6 +557,9 @@ def _fisher_nd(
     A: FloatArray, r: FloatArray, w: FloatArray, X: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(F (n, d, d), g = HᵀWe (n, d), χ² (n,)) at X (n, d)."""
+    if A.shape[-1] == 2:
+        f11, f12, f22, g1, g2, chi2 = _sums2(A[..., 0], A[..., 1], r, w, X[:, 0], X[:, 1])
+        return _stack2(f11, f12, f22), np.stack((g1, g2), -1), chi2
     D = X[:, None, :] - A
     dist = np.sqrt(np.einsum("nkd,nkd->nk", D, D))
     inv = np.where(dist > 1e-12, 1.0 / np.maximum(dist, 1e-12), 0.0)
@@ -489,6 +575,8 @@ def _gn_nd(
     A: FloatArray, r: FloatArray, w: FloatArray, X: FloatArray, iterations: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray]:
     """Fixed-count Gauss–Newton per row; returns (X, F, χ²) at the final point and an ok mask."""
+    if A.shape[-1] == 2:
+        return _gn2_batch(A, r, w, X, iterations)
     d = A.shape[-1]
     cap = (np.max(np.where(w > 0, r, 0.0), axis=-1) + 1.0)[:, None]
     eye = np.eye(d)
@@ -650,9 +738,65 @@ def _wls_from(p: _Problem, idx: Sequence[int], seed: Sequence[float]) -> _Sol:
         xs, ys, r, _, w = p.cols(idx)
         x, y, a11, a12, a22, chi2, sse = _gn2(xs, ys, r, w, seed[0], seed[1])
         return _Sol([x, y], (a11, a12, a22), chi2, tuple(idx), sse)
-    A, r_a, w_a = p.arrays(idx)
-    X = _gn_nd(A[None], r_a[None], w_a[None], np.asarray(seed, dtype=np.float64)[None], 8)[0]
-    return _fisher_at(p, idx, X[0].tolist())
+    rows = p.rows
+    sub = rows if len(idx) == p.k else [rows[i] for i in idx]
+    r = p.r if len(idx) == p.k else [p.r[i] for i in idx]
+    w = p.w if len(idx) == p.k else [p.w[i] for i in idx]
+    x3, F3, chi2, sse = _gn3(sub, r, w, list(seed))
+    return _Sol(x3, np.array(F3), chi2, tuple(idx), sse)
+
+
+def _gn3(
+    rows: list[list[float]], r: list[float], w: list[float], x: list[float]
+) -> tuple[list[float], list[list[float]], float, float]:
+    """3-D plain-float Gauss–Newton (as :func:`_gn2`, Cramer's rule for the 3×3 step)."""
+    tol2 = (1e-3 * min(1.0 / math.sqrt(max(w)), 1.0)) ** 2
+    cap = max(r) + 1.0
+    px, py, pz = x
+    F = [[0.0] * 3 for _ in range(3)]
+    chi2 = sse = 0.0
+    for _ in range(_MAX_ITER):
+        a11 = a12 = a13 = a22 = a23 = a33 = b1 = b2 = b3 = chi2 = sse = 0.0
+        for (ax, ay, az), ri, wi in zip(rows, r, w, strict=False):
+            dx, dy, dz = px - ax, py - ay, pz - az
+            d2 = dx * dx + dy * dy + dz * dz
+            di = math.sqrt(d2)
+            e = ri - di
+            sse += e * e
+            chi2 += wi * e * e
+            if d2 > 1e-24:
+                t = wi / d2
+                a11 += t * dx * dx
+                a12 += t * dx * dy
+                a13 += t * dx * dz
+                a22 += t * dy * dy
+                a23 += t * dy * dz
+                a33 += t * dz * dz
+                g = wi * e / di
+                b1 += g * dx
+                b2 += g * dy
+                b3 += g * dz
+        F = [[a11, a12, a13], [a12, a22, a23], [a13, a23, a33]]
+        lam = 1e-9 * (a11 + a22 + a33) + 1e-12
+        m11, m22, m33 = a11 + lam, a22 + lam, a33 + lam
+        c11 = m22 * m33 - a23 * a23
+        c12 = a13 * a23 - a12 * m33
+        c13 = a12 * a23 - a13 * m22
+        det = m11 * c11 + a12 * c12 + a13 * c13
+        c22 = m11 * m33 - a13 * a13
+        c23 = a12 * a13 - m11 * a23
+        c33 = m11 * m22 - a12 * a12
+        sx = (c11 * b1 + c12 * b2 + c13 * b3) / det
+        sy = (c12 * b1 + c22 * b2 + c23 * b3) / det
+        sz = (c13 * b1 + c23 * b2 + c33 * b3) / det
+        step2 = sx * sx + sy * sy + sz * sz
+        if step2 > cap * cap:
+            f = cap / math.sqrt(step2)
+            sx, sy, sz = sx * f, sy * f, sz * f
+        px, py, pz = px + sx, py + sy, pz + sz
+        if step2 <= tol2:
+            break
+    return [px, py, pz], F, chi2, sse
 
 
 def _linear_seed(p: _Problem, idx: Sequence[int]) -> tuple[list[float], float]:
@@ -795,7 +939,7 @@ def trilaterate(
             _check_distinct(p, idx)
             # the linear system loses the across-line coordinate: take it from the twin seeds
             # keep the closed-form solution itself unless the linear system is singular
-            floor = 1e-9
+            floor = 1e-4
             sols = [_fisher_at(p, idx, t) for t in _flat_seeds(p, idx, seed, ratio, floor)]
             sol, twin = _choose_twin(p, idx, sols, pr)
             return _make_fix(p, sol, "linear", twin, resolved=pr is not None)
@@ -878,7 +1022,7 @@ def trilaterate_batch(
     ranges: npt.ArrayLike,
     method: str = "wls",
     sigmas: npt.ArrayLike | None = None,
-    iterations: int = 4,
+    iterations: int = 3,
     prior: npt.ArrayLike | None = None,
 ) -> BatchFix:
     """Vectorised :func:`trilaterate` over n independent problems.
@@ -906,15 +1050,10 @@ def trilaterate_batch(
         S = np.full((n, k), DEFAULT_SIGMA_M)
     else:
         S = np.broadcast_to(np.asarray(sigmas, dtype=np.float64), (n, k))
-    valid = (
-        np.isfinite(R)
-        & (R >= 0.0)
-        & (R <= MAX_ABS_M)
-        & np.isfinite(A).all(-1)
-        & (np.abs(A) <= MAX_ABS_M).all(-1)
-        & np.isfinite(S)
-        & (S > 0.0)
-    )
+    # comparisons are False for NaN, and inf fails the bound: no separate isfinite passes
+    valid = (R >= 0.0) & (R <= MAX_ABS_M) & (S > 0.0) & (S <= MAX_ABS_M)
+    for c in range(d):
+        valid &= np.abs(A[..., c]) <= MAX_ABS_M
     A = np.where(valid[..., None], A, 0.0)
     R = np.where(valid, R, 0.0)
     W = np.where(valid, 1.0 / np.where(valid, S, 1.0) ** 2, 0.0)
@@ -925,7 +1064,29 @@ def trilaterate_batch(
             raise GeometryError(f"prior must be ({n}, {d}), got {pri.shape}")
     # degenerate rows may divide by zero on the way; _finish_batch replaces whatever they hold
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        return _batch_core(A, R, W, valid, pri, method, iterations)
+        if n <= _BATCH_CHUNK:
+            return _batch_core(A, R, W, valid, pri, method, iterations)
+        # chunks keep the (chunk, k) temporaries in cache: about 2x over one pass at n = 1e5
+        parts = [
+            _batch_core(
+                A[i : i + _BATCH_CHUNK],
+                R[i : i + _BATCH_CHUNK],
+                W[i : i + _BATCH_CHUNK],
+                valid[i : i + _BATCH_CHUNK],
+                None if pri is None else pri[i : i + _BATCH_CHUNK],
+                method,
+                iterations,
+            )
+            for i in range(0, n, _BATCH_CHUNK)
+        ]
+    return BatchFix(
+        np.concatenate([b.positions for b in parts]),
+        np.concatenate([b.covariances for b in parts]),
+        np.concatenate([b.residual_rms_m for b in parts]),
+        np.concatenate([b.degenerate for b in parts]),
+        np.concatenate([b.n_used for b in parts]),
+        method,
+    )
 
 
 def _batch_core(
@@ -1052,17 +1213,33 @@ def _finish_batch(
     d = A.shape[2]
     used = W > 0
     rmin = np.min(np.where(used, R, np.inf), axis=-1)
-    rmin = np.where(np.isfinite(rmin), rmin, np.where(used.any(-1), 0.0, 1.0e3))
+    rmin = np.where(n_used > 0, rmin, 1.0e3)
     smax = np.max(np.where(used, 1.0 / np.sqrt(np.where(used, W, 1.0)), 0.0), axis=-1)
     cap = (rmin + smax) ** 2 + 1e-12
-    mu, V = np.linalg.eigh(F)
     floor = 1.0 / cap
-    deg = ~ok | (mu[:, 0] < floor)
-    cov = np.einsum("nij,nj,nkj->nik", V, 1.0 / np.maximum(mu, floor[:, None]), V)
-    D = X[:, None, :] - A
-    res = np.where(used, R - np.sqrt(np.einsum("nkd,nkd->nk", D, D)), 0.0)
-    rms = np.sqrt((res * res).sum(-1) / np.maximum(n_used, 1))
-    finite = np.isfinite(X).all(-1) & np.isfinite(cov).all((-1, -2)) & np.isfinite(rms)
+    if d == 2:
+        f11, f12, f22 = F[:, 0, 0], F[:, 0, 1], F[:, 1, 1]
+        mu_min = 0.5 * (f11 + f22) - np.hypot(0.5 * (f11 - f22), f12)
+        thin = mu_min < floor
+        det = np.where(thin, 1.0, f11 * f22 - f12 * f12)
+        cov = _stack2(f22 / det, -f12 / det, f11 / det)
+        if thin.any():  # eigen-decompose only the rows that need inflating
+            mu, V = np.linalg.eigh(F[thin])
+            lim = np.maximum(mu, floor[thin, None])
+            cov[thin] = np.einsum("nij,nj,nkj->nik", V, 1.0 / lim, V)
+    else:
+        mu, V = np.linalg.eigh(F)
+        thin = mu[:, 0] < floor
+        cov = np.einsum("nij,nj,nkj->nik", V, 1.0 / np.maximum(mu, floor[:, None]), V)
+    deg = ~ok | thin
+    d2 = np.zeros(R.shape)
+    for c in range(d):
+        dc = X[:, c, None] - A[..., c]
+        d2 += dc * dc
+    res = np.where(used, R - np.sqrt(d2), 0.0)
+    rms = np.sqrt(np.einsum("nk,nk->n", res, res) / np.maximum(n_used, 1))
+    probe = rms + X.reshape(len(X), -1).sum(-1) + cov.reshape(len(X), -1).sum(-1)
+    finite = np.isfinite(probe)
     bad = ~ok | ~finite
     if bad.any():
         cnt = np.maximum(used.sum(-1), 1)[:, None]
@@ -1136,6 +1313,8 @@ def select_anchors(
         raise ValueError(f"k must be >= 1, got {k}")
     C = np.asarray(candidates, dtype=np.float64)
     p = np.asarray(position, dtype=np.float64).reshape(-1)
+    if C.size == 0:
+        return np.zeros(0, dtype=np.intp)
     if C.ndim != 2 or C.shape[1] != p.shape[0]:
         raise GeometryError(f"candidates (N, d) and position (d,) disagree: {C.shape} vs {p.shape}")
     if not np.isfinite(p).all():
@@ -1473,6 +1652,7 @@ def _counters() -> dict[str, int]:
             "partial_updates",
             "resets",
             "heading_corrections",
+            "heading_rejected",
         ),
         0,
     )
@@ -1651,6 +1831,10 @@ class Localizer:
         A = np.asarray(anchors_xy, dtype=np.float64)
         r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
         k = r.shape[0]
+        if k == 0 and A.size == 0:  # nobody in range this round
+            A = A.reshape(0, 2)
+            anchor_cov = None
+            sigmas_m = None
         if A.shape != (k, 2):
             raise GeometryError(f"anchors_xy must be ({k}, 2) to match ranges, got {A.shape}")
         s = (
@@ -1727,6 +1911,9 @@ class Localizer:
         n = self.odom_noise
         r_var = 0.5 * (ref.var_xy + new.var_xy) / (dist * dist) + n.across_var_per_m / odist
         pth = float(self._P[2, 2])
+        if innov * innov > self.gate_chi2 * (pth + r_var):
+            self.counters["heading_rejected"] += 1  # an NLOS fix bent the chord
+            return
         gain = pth / (pth + r_var)
         self._x[2] = _wrap(float(self._x[2]) + gain * innov)
         self._P[2, 2] = (1.0 - gain) * pth

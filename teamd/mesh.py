@@ -5,9 +5,10 @@ plain value (``bytes``, ``str``) delivered on the event loop.
 
 Threads. Zenoh runs every callback on a thread of its own (one Python thread per declared
 entity, ``/work/shared/specs/zenoh.md`` §3). Those callbacks here only copy the payload to
-``bytes`` and hand it to the loop with ``loop.call_soon_threadsafe`` into a bounded inbox; they
-tolerate a closed loop, because Zenoh keeps running queued callbacks after ``undeclare()`` and
-``close()`` return. Nothing else touches asyncio off the loop (the python-can notifier pattern).
+``bytes``, put it in a bounded inbox (under a lock, overflow policy applied there) and wake the
+loop with ``loop.call_soon_threadsafe``; they tolerate a closed loop, because Zenoh keeps
+running queued callbacks after ``undeclare()`` and ``close()`` return. Nothing else touches
+asyncio off the loop (the python-can notifier pattern).
 
 Topology. In zenoh 1.10 peers never relay for other peers and only routers route across hops
 (§2), so a TEAM daemon's session is a *router* by default: a robot with no direct link to the
@@ -25,6 +26,7 @@ import enum
 import json
 import logging
 import socket
+import threading
 from collections import OrderedDict, deque
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
@@ -52,9 +54,9 @@ class MeshSettings(BaseModel):
 
     Safe defaults: a router (the only mode that relays, §2) listening on port 7447, no
     multicast scouting and no gossip (the topology is what ``connect`` says; a team never
-    discovers a stranger's session), a 3 s link lease (a frozen or out-of-range neighbour is
-    dropped after ~2.7 s instead of ~9 s) and a 2 s open timeout (a frozen neighbour whose kernel
-    still accepts TCP costs 2 s, not 10 s, before failover).
+    discovers a stranger's session), a 3 s link lease (traffic through a frozen or out-of-range
+    relay fails over after 2.5 s instead of 8 s, benchmarks/bench_mesh_failover.py) and a 2 s
+    open timeout (a frozen neighbour whose kernel still accepts TCP costs 2 s, not 10 s).
 
     ``zenoh_config_file`` is a Zenoh JSON5 file (endpoints, TLS, access control, anything Zenoh
     knows). Merge rule, key by key: a key the file sets is taken from the file; every key of the
@@ -228,11 +230,12 @@ class Overflow(enum.StrEnum):
 
 
 class _Stream(Generic[T]):
-    """A bounded buffer filled from Zenoh threads via the loop, read as an async iterator.
+    """A bounded inbox filled on Zenoh threads, read on the loop as an async iterator.
 
-    Only ``_push`` (scheduled with ``call_soon_threadsafe``) and the readers touch the buffer,
-    all on the loop thread. For LATEST_PER_KEY an item replaces the pending item of its key in
-    place (it keeps its turn); a new key in a full buffer evicts the oldest pending key.
+    The overflow policy is applied where items arrive, under a lock, so the inbox is bounded
+    even while the loop is busy; the loop is woken once per burst (the python-can notifier
+    pattern), not once per sample. For LATEST_PER_KEY an item replaces the pending item of its
+    key in place (it keeps its turn); a new key in a full inbox evicts the oldest pending key.
     """
 
     def __init__(
@@ -253,8 +256,10 @@ class _Stream(Generic[T]):
         self._mesh = mesh
         self._loop = mesh.loop
         self._key_of = key_of
+        self._lock = threading.Lock()
         self._fifo: deque[T] = deque()
         self._by_key: OrderedDict[str, T] = OrderedDict()
+        self._wake_scheduled = False
         self._ready = asyncio.Event()
         self._closed = False
         self._entity: Any = None  # the zenoh subscriber, set by the Mesh after declaring
@@ -263,14 +268,16 @@ class _Stream(Generic[T]):
     def _deliver(self, item: T) -> None:
         if self._closed:
             return
+        with self._lock:
+            self._insert(item)
+            if self._wake_scheduled:
+                return
+            self._wake_scheduled = True
         # the loop may be closed already: callbacks outlive close() (zenoh.md §3)
         with contextlib.suppress(RuntimeError):
-            self._loop.call_soon_threadsafe(self._push, item)
+            self._loop.call_soon_threadsafe(self._wake)
 
-    # -- loop side
-    def _push(self, item: T) -> None:
-        if self._closed:
-            return
+    def _insert(self, item: T) -> None:
         self.received += 1
         if self.overflow is Overflow.LATEST_PER_KEY:
             key = self._key_of(item)
@@ -280,14 +287,18 @@ class _Stream(Generic[T]):
                 self._by_key.popitem(last=False)
                 self.dropped += 1
             self._by_key[key] = item
-        elif len(self._fifo) >= self.maxsize:
-            self.dropped += 1
-            if self.overflow is Overflow.DROP_NEWEST:
-                return
-            self._fifo.popleft()
+        elif len(self._fifo) < self.maxsize:
             self._fifo.append(item)
         else:
-            self._fifo.append(item)
+            self.dropped += 1
+            if self.overflow is Overflow.DROP_OLDEST:
+                self._fifo.popleft()
+                self._fifo.append(item)
+
+    # -- loop side
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_scheduled = False
         self._ready.set()
 
     @property
@@ -299,10 +310,11 @@ class _Stream(Generic[T]):
         return self._closed
 
     def get_nowait(self) -> T | None:
-        if self._by_key:
-            return self._by_key.popitem(last=False)[1]
-        if self._fifo:
-            return self._fifo.popleft()
+        with self._lock:
+            if self._by_key:
+                return self._by_key.popitem(last=False)[1]
+            if self._fifo:
+                return self._fifo.popleft()
         return None
 
     async def recv(self) -> T:
@@ -313,6 +325,7 @@ class _Stream(Generic[T]):
                 return item
             if self._closed:
                 raise MeshError(f"subscription to {self.key_expr!r} is closed")
+            # no await between the empty check and clear(): a later _deliver schedules _wake
             self._ready.clear()
             await self._ready.wait()
 
@@ -532,9 +545,13 @@ class Queryable:
 
     # -- loop side
     def _start(self, zq: zenoh.Query, query: Query) -> None:
-        if self._closed or len(self._tasks) >= self.max_in_flight:
+        if self._closed:  # no new task once closing: finalise at once
             self.rejected += 1
-            coro = self._finish(zq, [], "busy" if not self._closed else "closed")
+            _drop(zq)
+            return
+        if len(self._tasks) >= self.max_in_flight:
+            self.rejected += 1
+            coro = self._finish(zq, [], "busy")
         else:
             coro = self._serve(zq, query)
         task = self._loop.create_task(coro, name=f"query {self.key_expr}")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -134,7 +135,11 @@ def write_truth(world: World, path_yaml: Path) -> None:
 
 def map_metrics(grid: OccupancyGrid, world: World) -> dict[str, object]:
     err = compare_maps(grid, world.occupied, world.resolution_m, world.origin_xy)
-    d = {k: v for k, v in err.__dict__.items() if isinstance(v, int | float)}
+    d: dict[str, object] = {}
+    for f in dataclasses.fields(err):
+        v = getattr(err, f.name)
+        if isinstance(v, int | float):
+            d[f.name] = v
     d["explored_area_m2"] = grid.explored_area_m2()
     return d
 
@@ -178,7 +183,6 @@ async def mission(s: MissionSettings) -> MissionResult:
     duration_s = s.duration_s or world.scenario.duration_s
     params = (s.sim or SimParams()).model_copy(update={"lidar_rate_hz": s.lidar_rate_hz})
     sim = Simulation(world, params, seed=s.seed, n_robots=s.robots, record=s.write_logs)
-    clock = ScaledClock(s.speedup)
     out = s.out_dir
     out.mkdir(parents=True, exist_ok=True)
     ids = sim.robot_ids
@@ -191,7 +195,13 @@ async def mission(s: MissionSettings) -> MissionResult:
     wall0 = time.monotonic()
     agents: list[Agent] = []
     async with AsyncExitStack() as stack:
+        # Routers take about 0.5 s each to open: open them all before simulated time starts.
         sink_mesh = await stack.enter_async_context(Mesh(sink_cfg.mesh))
+        meshes = [
+            await stack.enter_async_context(Mesh(_mesh_settings(ports[i + 1], [ports[0]])))
+            for i in range(len(ids))
+        ]
+        clock = ScaledClock(s.speedup)
         sink = Sink(sink_cfg, sink_mesh, clock)
         for i, rid in enumerate(ids):
             st = starts[rid]
@@ -204,10 +214,10 @@ async def mission(s: MissionSettings) -> MissionResult:
                 target_heading_rad=st.target_heading_rad,
                 waypoints=st.waypoints,
                 team_members=tuple(ids),
-                mesh=_mesh_settings(ports[i + 1], [ports[0]]),
+                mesh=meshes[i].settings,
                 devices=SimDevices(world=s.world, seed=s.seed),
             )
-            mesh = await stack.enter_async_context(Mesh(cfg.mesh))
+            mesh = meshes[i]
             radio = await stack.enter_async_context(sim.radio(rid))
             lidar = await stack.enter_async_context(sim.lidar(rid))
             base = await stack.enter_async_context(sim.base(rid))

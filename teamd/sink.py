@@ -30,7 +30,7 @@ from teamd.errors import WireError
 from teamd.grid import GridConfig, MergedGrid, OccupancyGrid
 from teamd.mesh import Mesh, Overflow
 from teamd.tdma_clock import Clock
-from teamd.wire import DropCounter, Keys, PoseMsg, TileMsg, TileRequest, decode, encode
+from teamd.wire import DropCounter, DropReason, Keys, PoseMsg, TileMsg, TileRequest, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ class Sink:
         self._rx_poses = 0
         self._rx_tiles = 0
         self._rates: dict[str, float] = {"poses_per_s": 0.0, "tiles_per_s": 0.0}
-        self._queries: set[asyncio.Task[None]] = set()
+        self._queries: set[asyncio.Task[int]] = set()
         self.tiles_applied = 0
         self.tiles_duplicate = 0
         if self.store is not None:
@@ -146,7 +146,7 @@ class Sink:
         try:
             changed = self.merged.apply(str(msg.robot), (msg.tx, msg.ty), msg.version, msg.data)
         except (ValueError, WireError) as exc:
-            self.drops.count(WireError(f"undecodable tile: {exc}"))
+            self.drops.count(WireError(f"undecodable tile: {exc}"), DropReason.TILE_DATA)
             return
         v = self._view(msg.robot)
         if changed:

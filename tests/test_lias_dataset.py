@@ -161,7 +161,8 @@ def test_lias_rmse(lias: Lias, method: str, calibrated: bool) -> None:
     bias = calibrate(lias, split) if calibrated else None
     rmse, p95, worst = summary(errors(lias, method, slice(split, None), bias))
     print(
-        f"LIAS {method:8s} calibrated={calibrated!s:5s} rmse={rmse:.3f} p95={p95:.3f} max={worst:.3f}"
+        f"LIAS {method:8s} calibrated={calibrated!s:5s} "
+        f"rmse={rmse:.3f} p95={p95:.3f} max={worst:.3f}"
     )
     assert rmse <= RMSE_BOUND_M[(method, calibrated)]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from teamd.mapio import (
     write_map_server,
     write_pgm,
 )
+from teamd.png import decode_png, encode_png, read_png, write_png
 
 _YAML = """\
 image: {image}
@@ -227,3 +230,88 @@ def test_write_rejects_bad_input(tmp_path: Path, occ: np.ndarray, res: float, me
         write_map_server(tmp_path / "m.yaml", occ, res, (0.0, 0.0))
     assert message in str(info.value)
     assert not (tmp_path / "m.pgm").exists()
+
+
+# --- teamd.png --------------------------------------------------------------------------------
+
+
+def _paeth(a: int, b: int, c: int) -> int:
+    p = a + b - c
+    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+    return a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+
+
+def _png_with_filters(pixels: np.ndarray, filters: list[int], colour: int) -> bytes:
+    """A PNG whose rows use the given filter types, filtered by the spec's definitions."""
+    height, width = pixels.shape[:2]
+    bpp = 1 if pixels.ndim == 2 else pixels.shape[2]
+    rows = pixels.reshape(height, -1).astype(int)
+    out = bytearray()
+    prev = [0] * rows.shape[1]
+    for r, kind in enumerate(filters):
+        line = rows[r].tolist()
+        out.append(kind)
+        for i, x in enumerate(line):
+            a = line[i - bpp] if i >= bpp else 0
+            b = prev[i]
+            c = prev[i - bpp] if i >= bpp else 0
+            pred = [0, a, b, (a + b) // 2, _paeth(a, b, c)][kind]
+            out.append((x - pred) & 0xFF)
+        prev = line
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(bytes(out)))
+        + chunk(b"IEND", b"")
+    )
+
+
+@given(
+    image=hnp.arrays(
+        np.uint8,
+        st.tuples(st.integers(1, 6), st.integers(1, 7), st.sampled_from([3, 4])),
+    ),
+    filters=st.lists(st.integers(0, 4), min_size=6, max_size=6),
+)
+def test_png_reader_undoes_every_filter(image: np.ndarray, filters: list[int]) -> None:
+    colour = 2 if image.shape[2] == 3 else 6
+    data = _png_with_filters(image, filters[: image.shape[0]], colour)
+    np.testing.assert_array_equal(decode_png(data), image)
+
+
+@given(
+    image=hnp.arrays(
+        np.uint8,
+        st.one_of(
+            st.tuples(st.integers(1, 9), st.integers(1, 9)),
+            st.tuples(st.integers(1, 9), st.integers(1, 9), st.sampled_from([2, 3, 4])),
+        ),
+    )
+)
+def test_png_write_read_round_trip(image: np.ndarray) -> None:
+    np.testing.assert_array_equal(decode_png(encode_png(image)), image)
+
+
+def test_png_errors_name_the_problem(tmp_path: Path) -> None:
+    good = encode_png(np.zeros((2, 2), np.uint8))
+    with pytest.raises(ConfigError, match="bad signature"):
+        decode_png(b"GIF89a" + good[6:])
+    broken = bytearray(good)
+    broken[20] ^= 0xFF  # inside IHDR
+    with pytest.raises(ConfigError, match="bad CRC"):
+        decode_png(bytes(broken), source="x.png")
+    with pytest.raises(ConfigError, match="truncated"):
+        decode_png(good[:-12])
+    with pytest.raises(ConfigError, match="cannot read PNG"):
+        read_png(tmp_path / "missing.png")
+    with pytest.raises(ConfigError, match="uint8"):
+        encode_png(np.zeros((2, 2), np.float32))
+    write_png(tmp_path / "ok.png", np.full((3, 4, 3), 7, np.uint8))
+    assert read_png(tmp_path / "ok.png").shape == (3, 4, 3)

@@ -211,8 +211,8 @@ def test_inbox_policies_match_their_definition(
     loop = asyncio.new_event_loop()
     try:
         stream = _stream(loop, maxsize, overflow)
-        for key, value in items:
-            stream._push(Sample(key, bytes([value])))
+        for key, value in items:  # as Zenoh's thread would, with the loop not draining
+            stream._deliver(Sample(key, bytes([value])))
         kept = []
         while (item := stream.get_nowait()) is not None:
             kept.append((item.key, item.payload[0]))
@@ -239,7 +239,7 @@ def test_a_callback_after_the_loop_closed_is_harmless() -> None:
     thread.start()
     thread.join(WAIT_S)
     assert errors == []
-    assert stream.received == 0
+    assert stream.received == 1  # buffered, and nobody scheduled on the dead loop
 
 
 # ------------------------------------------------------------------------------ pub/sub
@@ -297,6 +297,29 @@ async def test_overflow_policies_with_a_stalled_consumer() -> None:
         assert sorted(drain(latest)) == [("x", 57), ("y", 58), ("z", 59)]
         assert (oldest.dropped, newest.dropped, latest.dropped) == (55, 55, 57)
         assert oldest.pending == newest.pending == latest.pending == 0
+
+
+async def test_inbox_stays_bounded_while_the_loop_is_stalled() -> None:
+    pa = free_tcp_port()
+    async with contextlib.AsyncExitStack() as stack:
+        a, b = await open_all(stack, loopback_settings(pa), loopback_settings(None, [pa]))
+        sub = b.subscribe("t1/stall", maxsize=5, overflow=Overflow.DROP_OLDEST)
+        pub = a.publisher("t1/stall", congestion=Congestion.BLOCK)
+        await pub.wait_matching(WAIT_S)
+        await routes_up(a, b)
+
+        def stall_the_loop() -> tuple[int, int, int]:
+            # runs on the loop thread and blocks it: nothing scheduled on the loop can run
+            sender = threading.Thread(target=lambda: [pub.put(bytes([i])) for i in range(100)])
+            sender.start()
+            deadline = time.monotonic() + WAIT_S
+            while sub.received < 100 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            sender.join(WAIT_S)
+            return sub.received, sub.pending, sub.dropped
+
+        assert stall_the_loop() == (100, 5, 95)
+        assert [s.payload[0] for s in await collect(sub, 5)] == [95, 96, 97, 98, 99]
 
 
 async def test_rogue_garbage_on_a_pose_key_is_counted_not_fatal() -> None:

@@ -709,6 +709,11 @@ class Pozyx(RangingRadio):
         return await find_pozyx_port(self.config.baudrate)
 
     async def _handshake(self) -> None:
+        # Under the lock: an operation queued before an unplug must not interleave with it.
+        async with self._lock:
+            await self._handshake_locked()
+
+    async def _handshake_locked(self) -> None:
         self._parser.reset()
         who = b""
         for attempt in range(self.config.open_attempts):
@@ -819,13 +824,13 @@ class Pozyx(RangingRadio):
 
     async def read_register(self, address: int, n_bytes: int) -> bytes:
         """Read ``n_bytes`` registers from ``address`` (chunked as pypozyx does)."""
-        self._check_up()
         async with self._lock:
+            self._check_up()
             return await self._read(address, n_bytes)
 
     async def write_register(self, address: int, data: bytes) -> None:
-        self._check_up()
         async with self._lock:
+            self._check_up()
             await self._write(address, data)
 
     async def error_code(self) -> int:
@@ -836,8 +841,8 @@ class Pozyx(RangingRadio):
         """Change this radio's network id (not saved to flash) and verify it."""
         if not 0 <= network_id <= 0xFFFF:
             raise ValueError(f"network id must be 0..0xffff, got {network_id}")
-        self._check_up()
         async with self._lock:
+            self._check_up()
             await self._write(REG_NETWORK_ID, struct.pack("<H", network_id))
             (read_back,) = struct.unpack("<H", await self._read(REG_NETWORK_ID, 2))
         if read_back != network_id:
@@ -852,8 +857,8 @@ class Pozyx(RangingRadio):
         return decode_uwb_settings(await self._read(REG_UWB_CHANNEL, 4))
 
     async def _read_settings(self) -> UwbSettings:
-        self._check_up()
         async with self._lock:
+            self._check_up()
             return await self._read_uwb()
 
     async def _write_settings(self, wanted: UwbSettings) -> None:
@@ -865,8 +870,8 @@ class Pozyx(RangingRadio):
 
     async def write_settings(self, wanted: UwbSettings) -> None:
         """Write UWB settings (not saved to flash) and verify them by reading back."""
-        self._check_up()
         async with self._lock:
+            self._check_up()
             await self._write_settings(wanted)
 
     async def check_settings(self, wanted: UwbSettings) -> UwbSettings:
@@ -908,18 +913,18 @@ class Pozyx(RangingRadio):
 
     async def range_once(self, peer_id: int) -> float:
         """One raw two-way range to ``peer_id`` in metres; raises DeviceError/DeviceTimeout."""
-        self._check_up()
         async with self._lock:
+            self._check_up()
             await self._pace()
             return await self._range_once(peer_id)
 
     async def _range_samples(self, peer_id: int, samples: int) -> list[float]:
         if not 0 <= peer_id <= 0xFFFF:
             raise ValueError(f"peer id must be 0..0xffff, got {peer_id}")
-        self._check_up()
         ranges_m: list[float] = []
         failures = 0
         async with self._lock:
+            self._check_up()
             for _ in range(samples):
                 await self._pace()
                 try:
@@ -966,8 +971,8 @@ class Pozyx(RangingRadio):
 
     async def remote_settings(self, peer_id: int) -> UwbSettings:
         """A remote radio's UWB settings (reachable only if they match ours)."""
-        self._check_up()
         async with self._lock:
+            self._check_up()
             raw = await self._remote(peer_id, TX_REMOTE_READ, bytes((REG_UWB_CHANNEL, 4)), 4)
         return decode_uwb_settings(raw)
 
@@ -998,8 +1003,8 @@ class Pozyx(RangingRadio):
         ranges_m: list[float] = []
         failures = 0
         try:
-            self._check_up()
             async with asyncio.timeout(timeout_s), self._lock:
+                self._check_up()
                 while len(ranges_m) < samples and failures < self.config.max_consecutive_failures:
                     try:
                         ranges_m.append(await self._remote_range_once(from_id, to_id))

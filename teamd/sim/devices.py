@@ -106,18 +106,24 @@ def disc_hits(
     half = np.arcsin(np.minimum(radius_m / np.sqrt(d2), 1.0))
     first = np.ceil((bearing - half) / step).astype(np.intp)
     count = np.floor((bearing + half) / step).astype(np.intp) - first + 1
-    width = int(count.max(initial=0))
-    if width <= 0:
-        return out
-    beam = first[:, None] + np.arange(width)[None, :]  # (P, width), unwrapped beam numbers
-    world_angle = o[:, 2:3] + beam * step
-    p = rel[:, 0:1] * np.cos(world_angle) + rel[:, 1:2] * np.sin(world_angle)
-    disc = radius_m * radius_m - (d2[:, None] - p * p)
-    ok = (np.arange(width)[None, :] < count[:, None]) & (disc >= 0.0)
-    t = p - np.sqrt(np.where(ok, disc, 0.0))
-    ok &= t > 0.0
-    flat = scanner[:, None] * n_beams + beam % n_beams
-    np.minimum.at(out.ravel(), flat[ok], t[ok])
+    # Near discs span many beams, far ones few: padding every pair to the widest would waste
+    # most of the work, so pairs go in groups of similar width.
+    lo = 0
+    for hi in (8, 24, n_beams + 2):
+        sel = np.flatnonzero((count > lo) & (count <= hi))
+        lo = hi
+        if sel.size == 0:
+            continue
+        width = int(count[sel].max())
+        beam = first[sel, None] + np.arange(width)[None, :]  # unwrapped beam numbers
+        world_angle = o[sel, 2:3] + beam * step
+        p = rel[sel, 0:1] * np.cos(world_angle) + rel[sel, 1:2] * np.sin(world_angle)
+        disc = radius_m * radius_m - (d2[sel, None] - p * p)
+        ok = (np.arange(width)[None, :] < count[sel, None]) & (disc >= 0.0)
+        t = p - np.sqrt(np.where(ok, disc, 0.0))
+        ok &= t > 0.0
+        flat = scanner[sel, None] * n_beams + beam % n_beams
+        np.minimum.at(out.reshape(-1), flat[ok], t[ok])
     return out
 
 

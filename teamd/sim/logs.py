@@ -27,10 +27,10 @@ array                  shape        dtype    meaning
 ``collisions``         ()           i8       physics steps in which the robot was blocked
 =====================  ===========  =======  ==================================================
 
-Beam ``i`` of every scan points at ``beam_angles_rad[i]`` in the robot frame (meta.json gives
-``angle_min_rad``, ``angle_increment_rad`` and ``n_beams``; counter-clockwise, 0 = forward, the
-LiDAR at the robot's centre). The odometry frame of each robot starts at (0, 0, 0) at its start
-pose. :func:`read_sensor_log` reads a directory back into a :class:`SensorLog`.
+Beam ``i`` of every scan points at ``angle_min_rad + i·angle_increment_rad`` (meta.json; ``n_beams``
+of them) in the robot frame: counter-clockwise, 0 = forward, the LiDAR at the robot's centre.
+The odometry frame of each robot starts at (0, 0, 0) at its start pose. :func:`read_sensor_log`
+reads a directory back into a :class:`SensorLog`.
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ class SensorLog:
         out.mkdir(parents=True, exist_ok=True)
         (out / "meta.json").write_text(json.dumps(self.meta, indent=2, sort_keys=True) + "\n")
         for rid, rl in self.robots.items():
-            arrays: dict[str, npt.NDArray[Any]] = {name: getattr(rl, name) for name in _ARRAYS}
+            arrays: dict[str, Any] = {name: getattr(rl, name) for name in _ARRAYS}
             arrays["start_pose"] = rl.start_pose
             arrays["scan_ranges_m"] = rl.scan_ranges_m
             arrays["collisions"] = np.array(rl.collisions, dtype=np.int64)
@@ -225,7 +225,7 @@ class SensorRecorder:
         self.start_poses = np.array(start_poses, dtype=np.float64)
         self.beam_angles_rad = np.asarray(beam_angles_rad, dtype=np.float64)
         n = self.beam_angles_rad.shape[0]
-        inc = 2.0 * math.pi / n if n else 0.0
+        inc = float(self.beam_angles_rad[1] - self.beam_angles_rad[0]) if n > 1 else 0.0
         self.meta: dict[str, Any] = {
             "format": LOG_FORMAT,
             "version": LOG_VERSION,
@@ -233,7 +233,9 @@ class SensorRecorder:
             "n_beams": n,
             "angle_min_rad": float(self.beam_angles_rad[0]) if n else 0.0,
             "angle_increment_rad": inc,
-            "start_poses": {str(r): list(map(float, p)) for r, p in zip(robot_ids, start_poses)},
+            "start_poses": {
+                str(r): list(map(float, p)) for r, p in zip(robot_ids, start_poses, strict=True)
+            },
             **meta,
         }
         self._odom: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []

@@ -96,7 +96,7 @@ class SimParams(BaseModel):
     # Beyond this distance there is no reading, in either model.
     uwb_max_range_m: _Pos = 30.0
     # Recording rate of the odometry and true-pose streams in the sensor log.
-    log_odom_rate_hz: _Pos = 20.0
+    log_odom_rate_hz: _Pos = 25.0
 
     @model_validator(mode="after")
     def _check(self) -> SimParams:
@@ -285,14 +285,15 @@ class FleetState:
             m = movers.size
             rows = np.arange(m)
             everyone = self.pose[:, :2]
-            d_new = _pairwise(cand, everyone)  # (m, n)
-            d_old = _pairwise(cur, everyone)
+            lim2 = 4.0 * r * r  # squared distances throughout: (2r)²
+            d_new = _pairwise_sq(cand, everyone)  # (m, n)
+            d_old = _pairwise_sq(cur, everyone)
             d_new[rows, movers] = np.inf
             d_old[rows, movers] = np.inf
-            closer = (d_new < 2.0 * r) & (d_new < d_old)
-            d_both = _pairwise(cand, cand)  # (m, m)
+            closer = (d_new < lim2) & (d_new < d_old)
+            d_both = _pairwise_sq(cand, cand)  # (m, m)
             d_both[rows, rows] = np.inf
-            clash = (d_both < 2.0 * r) & (d_both < d_old[:, movers])
+            clash = (d_both < lim2) & (d_both < d_old[:, movers])
             hit |= closer.any(axis=1) | clash.any(axis=1)
         return hit
 
@@ -342,7 +343,8 @@ class FleetState:
         self.odom_w = dth / dt_s
 
 
-def _pairwise(a_xy: FloatArray, b_xy: FloatArray) -> FloatArray:
-    diff = a_xy[:, None, :] - b_xy[None, :, :]
-    out: FloatArray = np.hypot(diff[..., 0], diff[..., 1])
+def _pairwise_sq(a_xy: FloatArray, b_xy: FloatArray) -> FloatArray:
+    dx = a_xy[:, 0:1] - b_xy[None, :, 0]
+    dy = a_xy[:, 1:2] - b_xy[None, :, 1]
+    out: FloatArray = dx * dx + dy * dy
     return out

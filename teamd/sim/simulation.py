@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from teamd.drive import DriveParams
     from teamd.tdma_clock import Clock
 
-__all__ = ["SimParams", "Simulation", "run_standalone"]
+__all__ = ["SimParams", "Simulation", "drive_standalone", "run_standalone"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,8 @@ _ODOM, _LIDAR, _UWB, _SYSTEMATIC = 0, 1, 2, 3
 # Catching up with the clock, yield to the agents at least this often (wall seconds).
 _YIELD_EVERY_S = 0.02
 _LOS_CACHE_MAX = 4096
+# Scans' worth of LiDAR noise drawn per generator call.
+_NOISE_BLOCK = 32
 
 
 def _rng(seed: int, robot_id: int, sensor: int) -> np.random.Generator:
@@ -107,6 +109,11 @@ class Simulation:
             raise ConfigError(f"Simulation: duplicate robot ids in {self.robot_ids}")
         self.t_s = 0.0
         self.steps = 0
+        # Time is base + k·dt rather than a running sum, so 50 steps of 0.02 s end at exactly
+        # 1.0 s and the clock's wake-ups line up with the steps.
+        self._t_base_s = 0.0
+        self._k_since_base = 0
+        self._dt_base_s = p.physics_dt_s
         n = len(self.robot_ids)
 
         start_poses = np.array([(r.x_m, r.y_m, r.theta_rad) for r in starts], dtype=np.float64)
@@ -137,14 +144,19 @@ class Simulation:
         self._lidar_rngs = [_rng(seed, rid, _LIDAR) for rid in self.robot_ids]
         self._uwb_rngs = [_rng(seed, rid, _UWB) for rid in self.robot_ids]
 
-        beams = 2.0 * math.pi * np.arange(p.lidar_beams, dtype=np.float64) / p.lidar_beams
+        # The same expression the log reader uses, so beam angles round-trip bit for bit.
+        beams = np.arange(p.lidar_beams, dtype=np.float64) * (2.0 * math.pi / p.lidar_beams)
         beams.setflags(write=False)
         self.beam_angles_rad = beams
         self._scan_period_s = 1.0 / p.lidar_rate_hz
         phase = np.arange(n) / n if lidar_stagger else np.zeros(n)
-        self._next_scan_s = phase * self._scan_period_s
+        # The first revolution completes one period in (LDS-01: 5 Hz, so at 0.2 s).
+        self._next_scan_s = (phase + 1.0) * self._scan_period_s
         self._wall_cache = np.full((n, p.lidar_beams), np.inf)
-        self._wall_cache_pose = np.full((n, 3), np.nan)
+        self._true_cache = np.full((n, p.lidar_beams), np.inf)
+        self._noise_block = [np.empty((0, p.lidar_beams)) for _ in range(n)]
+        self._noise_at = [_NOISE_BLOCK] * n
+        self._seen_poses = np.full((n, n, 3), np.nan)
         self.latest_scans: list[Scan | None] = [None] * n
         self.scans_made = 0
         self.rays_cast = 0
@@ -164,9 +176,11 @@ class Simulation:
                 "lidar_min_m": p.lidar_min_m,
                 "lidar_max_m": p.lidar_max_m,
                 "wheel_scale_error": {
-                    str(r): float(v) for r, v in zip(self.robot_ids, wheel_scale)
+                    str(r): float(v) for r, v in zip(self.robot_ids, wheel_scale, strict=True)
                 },
-                "gyro_bias_radps": {str(r): float(v) for r, v in zip(self.robot_ids, gyro_bias)},
+                "gyro_bias_radps": {
+                    str(r): float(v) for r, v in zip(self.robot_ids, gyro_bias, strict=True)
+                },
             },
         )
 
@@ -277,7 +291,10 @@ class Simulation:
             raise ValueError(f"step: dt_s must be finite and > 0, got {dt_s}")
         self.fleet.step(dt)
         self.steps += 1
-        self.t_s += dt
+        if dt != self._dt_base_s:
+            self._t_base_s, self._k_since_base, self._dt_base_s = self.t_s, 0, dt
+        self._k_since_base += 1
+        self.t_s = self._t_base_s + self._k_since_base * dt
         if self._record:
             self.recorder.collisions = self.fleet.collisions
             if self.t_s >= self._next_odom_log_s - _EPS_S:
@@ -301,18 +318,8 @@ class Simulation:
         p = self.params
         f = self.fleet
         poses = f.pose[idx]
-        stale = ~np.all(self._wall_cache_pose[idx] == poses, axis=1)
-        if stale.any():
-            who = idx[stale]
-            angles = _safe_angles(poses[stale, 2:3] + self.beam_angles_rad[None, :])
-            walls = self.world.raycast_many(poses[stale, 0], poses[stale, 1], angles, p.lidar_max_m)
-            self._wall_cache[who] = walls
-            self._wall_cache_pose[who] = poses[stale]
-            self.rays_cast += walls.size
-        true_m = self._wall_cache[idx]
-        if f.n > 1:
-            true_m = np.minimum(true_m, self._body_ranges(idx, poses))
-        noise = np.stack([self._lidar_rngs[k].standard_normal(p.lidar_beams) for k in idx])
+        true_m = self._true_ranges(idx, poses)
+        noise = self._lidar_noise(idx)
         measured = true_m + p.lidar_sigma_m * noise
         no_return = ~np.isfinite(true_m) | (measured > p.lidar_max_m) | (measured < p.lidar_min_m)
         measured[no_return] = np.inf
@@ -337,14 +344,66 @@ class Simulation:
         if late.any():
             self._next_scan_s[idx[late]] = t + self._scan_period_s
 
-    def _body_ranges(self, idx: npt.NDArray[np.intp], poses: FloatArray) -> FloatArray:
-        """Ranges (m, n) to the other robots' bodies from the scanning robots ``idx``."""
+    def _lidar_noise(self, idx: npt.NDArray[np.intp]) -> FloatArray:
+        """Standard-normal noise (m, n) for the scanners ``idx``, each from its own stream.
+
+        Drawn in blocks of scans per robot: one generator call per scan costs more than the
+        scan's arithmetic.
+        """
+        n = self.params.lidar_beams
+        out = np.empty((idx.size, n))
+        for row, k in enumerate(idx):
+            at = self._noise_at[k]
+            if at >= _NOISE_BLOCK:
+                self._noise_block[k] = self._lidar_rngs[k].standard_normal((_NOISE_BLOCK, n))
+                at = 0
+            out[row] = self._noise_block[k][at]
+            self._noise_at[k] = at + 1
+        return out
+
+    def _true_ranges(self, idx: npt.NDArray[np.intp], poses: FloatArray) -> FloatArray:
+        """Noiseless ranges (m, n) of the scanners ``idx``: walls and the other robots' bodies.
+
+        Reused from the scanner's previous scan when neither it nor any robot within LiDAR
+        reach (then or now) has moved; walls are recast only when the scanner itself moved.
+        """
         p = self.params
-        xy = self.fleet.pose[:, :2]
-        d = np.hypot(xy[None, :, 0] - poses[:, None, 0], xy[None, :, 1] - poses[:, None, 1])
-        d[np.arange(idx.size), idx] = np.inf  # not itself
-        scanner, other = np.nonzero(d < p.lidar_max_m + p.robot_radius_m)
-        return disc_hits(poses, scanner, xy[other], p.robot_radius_m, p.lidar_beams)
+        everyone = self.fleet.pose
+        reach = p.lidar_max_m + p.robot_radius_m
+        rows = np.arange(idx.size)
+        seen = self._seen_poses[idx]  # (m, n, 3): everyone's poses at the cached scan
+        moved = np.any(seen != everyone[None, :, :], axis=2)  # NaN (never) counts as moved
+        d_now = np.hypot(
+            everyone[None, :, 0] - poses[:, None, 0], everyone[None, :, 1] - poses[:, None, 1]
+        )
+        d_then = np.hypot(
+            seen[:, :, 0] - seen[rows, idx, 0][:, None], seen[:, :, 1] - seen[rows, idx, 1][:, None]
+        )
+        near = (d_now < reach) | (d_then < reach)
+        near[rows, idx] = True
+        stale = (moved & near).any(axis=1)
+        if stale.any():
+            own = moved[rows, idx] & stale
+            if own.any():
+                who = idx[own]
+                angles = _safe_angles(poses[own, 2:3] + self.beam_angles_rad[None, :])
+                walls = self.world.raycast_many(poses[own, 0], poses[own, 1], angles, p.lidar_max_m)
+                self._wall_cache[who] = walls
+                self.rays_cast += walls.size
+            who = idx[stale]
+            true_m = self._wall_cache[who]
+            if self.fleet.n > 1:
+                d = d_now[stale]
+                d[np.arange(who.size), who] = np.inf  # not itself
+                scanner, other = np.nonzero(d < reach)
+                bodies = disc_hits(
+                    poses[stale], scanner, everyone[other, :2], p.robot_radius_m, p.lidar_beams
+                )
+                true_m = np.minimum(true_m, bodies)
+            self._true_cache[who] = true_m
+            self._seen_poses[who] = everyone[None, :, :]
+        out: FloatArray = self._true_cache[idx]
+        return out
 
     # --- real time ------------------------------------------------------------------------------
 
@@ -359,7 +418,7 @@ class Simulation:
         while stop is None or not stop.is_set():
             target = clock.now()
             burst_end = time.monotonic() + _YIELD_EVERY_S
-            while self.t_s + dt <= target + _EPS_S:
+            while self._next_t_s(dt) <= target + _EPS_S:
                 self.step()
                 if time.monotonic() > burst_end:
                     await asyncio.sleep(0)
@@ -376,7 +435,13 @@ class Simulation:
                         behind_s,
                         self.lag_warnings,
                     )
-            await clock.sleep_until(self.t_s + dt)
+            await clock.sleep_until(self._next_t_s(dt))
+
+    def _next_t_s(self, dt_s: float) -> float:
+        """The time one more step of ``dt_s`` reaches (the same arithmetic as :meth:`step`)."""
+        if dt_s != self._dt_base_s:
+            return self.t_s + dt_s
+        return self._t_base_s + (self._k_since_base + 1) * dt_s
 
     @property
     def log(self) -> SensorLog:
@@ -430,33 +495,67 @@ def run_standalone(
     the testbed) or the true pose. Commands are recomputed at ``control_rate_hz`` from the
     latest scan. Deterministic for a seed.
     """
-    from teamd.drive import DriveParams, drive_command
+    sim = Simulation(world, params, seed=seed, n_robots=n_robots, record=record)
+    drive_standalone(
+        sim,
+        world.scenario.duration_s if duration_s is None else duration_s,
+        mode,
+        window_s=window_s,
+        buffer_s=buffer_s,
+        drive=drive,
+        control_rate_hz=control_rate_hz,
+        pose_source=pose_source,
+        waypoint_radius_m=waypoint_radius_m,
+    )
+    return sim.log
+
+
+def drive_standalone(
+    sim: Simulation,
+    duration_s: float,
+    mode: Literal["tdma", "concurrent"] = "tdma",
+    *,
+    window_s: float = 5.0,
+    buffer_s: float = 0.3,
+    drive: DriveParams | None = None,
+    control_rate_hz: float = 5.0,
+    pose_source: Literal["odometry", "truth"] = "odometry",
+    waypoint_radius_m: float = 1.0,
+) -> None:
+    """Step ``sim`` for ``duration_s`` more seconds, robots driven as in :func:`run_standalone`.
+
+    The TDMA schedule starts at the simulation's current time.
+    """
+    from teamd.drive import DriveParams, drive_commands
     from teamd.tdma_clock import TdmaSchedule
 
-    sim = Simulation(world, params, seed=seed, n_robots=n_robots, record=record)
     p = sim.params
     dp = (
         drive
         if drive is not None
         else DriveParams(max_v_mps=p.max_v_mps, max_w_radps=p.max_w_radps)
     )
-    end_s = world.scenario.duration_s if duration_s is None else duration_s
-    if not (math.isfinite(end_s) and end_s >= 0):
-        raise ConfigError(f"run_standalone: duration_s must be finite and >= 0, got {end_s}")
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise ConfigError(f"drive_standalone: duration_s must be finite and >= 0, got {duration_s}")
     if not control_rate_hz > 0:
-        raise ConfigError(f"run_standalone: control_rate_hz must be > 0, got {control_rate_hz}")
-    schedule = TdmaSchedule(sim.robot_ids, window_s=window_s, buffer_s=buffer_s, mode=mode)
+        raise ConfigError(f"drive_standalone: control_rate_hz must be > 0, got {control_rate_hz}")
+    schedule = TdmaSchedule(
+        sim.robot_ids, window_s=window_s, buffer_s=buffer_s, t0_s=sim.t_s, mode=mode
+    )
     control_period_s = 1.0 / control_rate_hz
     next_control = np.zeros(len(sim.robot_ids))
     was_moving = np.zeros(len(sim.robot_ids), dtype=np.bool_)
     waypoint = [0] * len(sim.robot_ids)
-    steps = math.ceil(end_s / p.physics_dt_s - 1e-9)
+    steps = math.ceil(duration_s / p.physics_dt_s - 1e-9)
     concurrent = mode == "concurrent"
     for _ in range(steps):
         t = sim.t_s
         # One slot lookup per step (what is_moving does per robot, without the per-call cost).
         slot = schedule.slot_at(t)
         driving = t < slot.buffer_start_s
+        due: list[int] = []
+        scans: list[FloatArray] = []
+        errors: list[float] = []
         for k, rid in enumerate(sim.robot_ids):
             moving = driving and (concurrent or slot.owner == rid)
             if not moving:
@@ -484,7 +583,12 @@ def run_standalone(
                     heading = math.atan2(wy - y, wx - x)
                     break
                 waypoint[k] += 1
-            v, w = drive_command(scan.ranges_m, scan.angles_rad, heading - th, dp)
-            sim.set_command(rid, v, w)
+            due.append(k)
+            scans.append(scan.ranges_m)
+            errors.append(heading - th)
+        if due:
+            # All robots deciding this step in one batch; same twists as one at a time.
+            vs, ws = drive_commands(np.stack(scans), sim.beam_angles_rad, errors, dp)
+            for k, v, w in zip(due, vs, ws, strict=True):
+                sim.set_command(sim.robot_ids[k], float(v), float(w))
         sim.step()
-    return sim.log

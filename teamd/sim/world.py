@@ -16,12 +16,21 @@ Geometry conventions (team frame, metres, radians counter-clockwise from +x):
   starts inside an occupied cell reads 0; one that hits nothing within ``max_range_m`` reads
   ``inf``.
 
-The raycaster is sphere tracing over a clearance table with an exact finish, all beams of all
-robots at once: each step moves a beam to where it leaves its current cell plus the smallest
-distance from any point of that cell to any occupied cell (:func:`_cell_clearance_m`). In open
-space that is a long stride; next to walls it degrades into an exact cell-by-cell walk, so a
-hit lands on the cell boundary. No step can pass through an occupied cell, which is what makes
-the result exact rather than sampled.
+Two exact raycasters, chosen per origin, give the same ranges:
+
+- a *wall-face sweep* for a LiDAR revolution (a full circle of evenly spaced beams from a free
+  cell): the occupied cells that touch free space near the robot are looked up in square
+  tiles, each is intersected (slab method) with only the beams inside the angle it subtends,
+  and every beam keeps its nearest entry. Cost follows the wall length in range, with a fixed
+  number of numpy calls per batch, so ``raycast_many`` amortises them over many robots.
+- *sphere tracing with an exact finish* for any other beam set (line of sight, odd scans): a
+  beam moves to where it leaves its cell plus the smallest distance from any point of that
+  cell to any occupied cell (:func:`_cell_clearance_m`, one distance transform). That is a
+  long stride in the open and an exact cell-by-cell walk next to walls; no stride can pass
+  through an occupied cell, which is what makes it exact rather than sampled.
+
+A beam that clips a cell corner by less than about a nanometre may or may not count as
+entering it (either is right within rounding).
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ import math
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Final
 
@@ -67,12 +77,23 @@ _NUDGE_M: Final = 1e-9
 _EDGE_BIAS_CELLS: Final = 1e-8
 # Clearances are stored as float32; shaving this keeps every stride conservative.
 _CLEARANCE_SHAVE_M: Final = 1e-6
+# Scan sweep: tile side in cells, the range beyond which marching is cheaper, and how far beam
+# angles may stray from an even spacing for a scan to count as one.
+_TILE_CELLS: Final = 8
+_SWEEP_MAX_RANGE_CELLS: Final = 400
+_SWEEP_ANGLE_TOL_RAD: Final = 1e-9
+_TILE_MARGIN: Final = -(-(_SWEEP_MAX_RANGE_CELLS + 1) // _TILE_CELLS) + 2
+# Direction components below this are flat (no division blows up); the sweep stands in a tiny
+# positive slope for them, which gives the same half-open rule as the march.
+_FLAT_COMPONENT: Final = 1e-200
+_FLAT_SLOPE: Final = 1e-300
+_HALF_DIAG: Final = math.sqrt(0.5) * (1.0 + 1e-9)  # a cell's circumradius, in cells, rounded up
 # Extra robots (n_robots > scenario) keep this much from walls and from each other.
 _FORMATION_SPACING_M: Final = 0.8
 _FORMATION_WALL_MARGIN_M: Final = 0.25
 # Beyond this many cells from the nearest wall, free_space_clearance answers from the table
 # rather than an exact local search (error bound documented there).
-_EXACT_CLEARANCE_WINDOW_CELLS: Final = 12
+_EXACT_CLEARANCE_WINDOW_CELLS: Final = 40
 
 
 @dataclass(frozen=True)
@@ -163,6 +184,24 @@ class World:
         ).astype(np.float32)
         self._stride_flat = stride.ravel()
 
+        # Wall-face cells (occupied with a free 8-neighbour: the only cells a beam coming from
+        # free space can enter first), bucketed into square tiles so a scan visits only the
+        # faces near its robot. Stored as lower-left corners in padded cells, sorted by tile.
+        face = padded & ndimage.binary_dilation(~padded, structure=np.ones((3, 3), dtype=bool))
+        face_r, face_c = np.nonzero(face)
+        # A margin of empty tiles lets a scan's tile window run off the map unchecked.
+        self._n_tile_c = self._wp // _TILE_CELLS + 1 + 2 * _TILE_MARGIN
+        self._n_tile_r = padded.shape[0] // _TILE_CELLS + 1 + 2 * _TILE_MARGIN
+        tile = (face_r // _TILE_CELLS + _TILE_MARGIN) * self._n_tile_c + (
+            face_c // _TILE_CELLS + _TILE_MARGIN
+        )
+        order = np.argsort(tile, kind="stable")
+        self._face_c = face_c[order].astype(np.float64)
+        self._face_r = face_r[order].astype(np.float64)
+        self._tile_start = np.searchsorted(
+            tile[order], np.arange(self._n_tile_c * self._n_tile_r + 1)
+        )
+
     def __repr__(self) -> str:
         h, w = self.occupied.shape
         return (
@@ -191,8 +230,34 @@ class World:
         angles = np.asarray(angles_rad, dtype=np.float64)
         if angles.ndim != 1:
             raise GeometryError(f"raycast: angles_rad must be 1-D, got shape {angles.shape}")
-        out = self.raycast_many(np.array([x], dtype=np.float64), np.array([y]), angles, max_range_m)
-        return out[0]
+        x, y, max_r = float(x), float(y), float(max_range_m)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise GeometryError(f"raycast: non-finite origin ({x}, {y})")
+        n = angles.shape[0]
+        # The common case, one LiDAR revolution, goes straight to the sweep with scalar checks.
+        if n >= 8 and max_r / self.resolution_m <= _SWEEP_MAX_RANGE_CELLS and math.isfinite(max_r):
+            u = (x - self.origin_xy[0]) / self.resolution_m + 1.0
+            v = (y - self.origin_xy[1]) / self.resolution_m + 1.0
+            a0 = float(angles[0])
+            step = (float(angles[-1]) - a0) / (n - 1)
+            hp, wp = self._padded.shape
+            if (
+                max_r > 0
+                and 0 <= u < wp
+                and 0 <= v < hp
+                and not self._padded[int(v), int(u)]
+                and abs(step * n - 2 * math.pi) <= _SWEEP_ANGLE_TOL_RAD * n
+                and float(np.abs(angles - (a0 + step * _arange(n))).max()) <= _SWEEP_ANGLE_TOL_RAD
+            ):
+                rows = angles[None, :]
+                scan: FloatArray = self._sweep(
+                    np.array([u]), np.array([v]), np.array([a0]), np.cos(rows), np.sin(rows), max_r
+                )[0]
+                return scan
+        marched: FloatArray = self.raycast_many(
+            np.array([x]), np.array([y]), angles[None, :], max_r
+        )[0]
+        return marched
 
     def raycast_many(
         self,
@@ -205,6 +270,8 @@ class World:
 
         ``angles_rad`` is world-frame, either (n,) shared by all origins or (m, n) per origin
         (typically ``theta[:, None] + beam_angles[None, :]``). Semantics as :meth:`raycast`.
+        A full circle of evenly spaced counter-clockwise beams (a LiDAR revolution) takes the
+        fast wall-face sweep; any other beam set is marched. Both are exact.
         """
         x = np.asarray(xs, dtype=np.float64)
         y = np.asarray(ys, dtype=np.float64)
@@ -220,9 +287,9 @@ class World:
             raise GeometryError(
                 f"raycast_many: angles_rad must be (n,) or ({m}, n), got shape {a.shape}"
             )
-        if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        if not (_all_finite(x) and _all_finite(y)):
             raise GeometryError("raycast_many: non-finite origin coordinate")
-        if not np.isfinite(a).all():
+        if not _all_finite(a):
             raise GeometryError("raycast_many: non-finite beam angle")
         max_r = float(max_range_m)
         if not (math.isfinite(max_r) and max_r > 0):
@@ -230,14 +297,125 @@ class World:
         n = a.shape[1]
         if m == 0 or n == 0:
             return np.empty((m, n), dtype=np.float64)
+        cos = np.cos(a)
+        sin = np.sin(a)
+        res = self.resolution_m
+        u = (x - self.origin_xy[0]) / res + 1.0  # padded-grid coordinates, in cells
+        v = (y - self.origin_xy[1]) / res + 1.0
+        sweep = self._sweepable(u, v, a, max_r)
+        if sweep.all():
+            return self._sweep(u, v, a[:, 0], cos, sin, max_r)
+        out = np.empty((m, n))
+        if sweep.any():
+            out[sweep] = self._sweep(u[sweep], v[sweep], a[sweep, 0], cos[sweep], sin[sweep], max_r)
+        rest = ~sweep
+        k = int(np.count_nonzero(rest))
         beams = _Beams(
-            x_m=np.repeat(x, n),
-            y_m=np.repeat(y, n),
-            cos=np.cos(a).ravel(),
-            sin=np.sin(a).ravel(),
-            max_range_m=np.full(m * n, max_r),
+            x_m=np.repeat(x[rest], n),
+            y_m=np.repeat(y[rest], n),
+            cos=cos[rest].ravel(),
+            sin=sin[rest].ravel(),
+            max_range_m=np.full(k * n, max_r),
         )
-        return self._cast(beams).reshape(m, n)
+        out[rest] = self._cast(beams).reshape(k, n)
+        return out
+
+    def _sweepable(self, u: FloatArray, v: FloatArray, a: FloatArray, max_r: float) -> BoolArray:
+        """Origins (padded cells) whose scan :meth:`_sweep` takes: a full circle of evenly
+        spaced counter-clockwise beams from a free cell, within the range tiles pay off for."""
+        m, n = a.shape
+        if n < 8 or max_r / self.resolution_m > _SWEEP_MAX_RANGE_CELLS:
+            return np.zeros(m, dtype=np.bool_)
+        step = (a[:, -1:] - a[:, :1]) / (n - 1)  # (m, 1)
+        spread = np.maximum.reduce(np.abs(a - a[:, :1] - step * _arange(n)), axis=None)
+        closure = np.maximum.reduce(np.abs(step * n - 2 * math.pi), axis=None)
+        if not (spread <= _SWEEP_ANGLE_TOL_RAD and closure <= _SWEEP_ANGLE_TOL_RAD * n):
+            return np.zeros(m, dtype=np.bool_)
+        hp, wp = self._padded.shape
+        inside = (u >= 0) & (u < wp) & (v >= 0) & (v < hp)
+        flat = np.where(inside, v.astype(np.intp) * wp + u.astype(np.intp), 0)
+        free: BoolArray = inside & (self._stride_flat[flat] >= 0)
+        return free
+
+    def _sweep(
+        self,
+        u: FloatArray,
+        v: FloatArray,
+        a0: FloatArray,
+        cos: FloatArray,
+        sin: FloatArray,
+        max_r: float,
+    ) -> FloatArray:
+        """Exact ranges (m, n) of full evenly spaced scans from (u, v) (padded cells, free).
+
+        Instead of marching beams, every wall-face cell near a robot is intersected (slab
+        method) with just the beams inside the angle it subtends, and each beam keeps its
+        nearest entry. Work scales with the wall length in range, not with how beams graze
+        walls. ``a0`` (m,) is each scan's first angle; ``cos``/``sin`` (m, n) its beams.
+        """
+        res = self.resolution_m
+        m, n = cos.shape
+        tile = _TILE_CELLS
+        reach = max_r / res + 1.0  # covers the far corner of a cell whose near edge is in range
+        oc, orow = _tile_offsets(reach, tile)
+        window = orow * self._n_tile_c + oc  # (q,) tile-id offsets around the robot's tile
+        base = ((v // tile).astype(np.intp) + _TILE_MARGIN) * self._n_tile_c + (
+            (u // tile).astype(np.intp) + _TILE_MARGIN
+        )
+        tiles = (base[:, None] + window).ravel()
+        first = self._tile_start[tiles]
+        count = self._tile_start[tiles + 1] - first
+        face = _concat_ranges(first, count)
+        if m == 1:  # one scan: plain scalars instead of per-candidate gathers
+            robot = np.zeros(0, dtype=np.intp)
+            ru, rv, ra = float(u[0]), float(v[0]), float(a0[0])
+            lx = self._face_c[face] - ru  # face cell's lower-left corner, relative, in cells
+            ly = self._face_r[face] - rv
+            cx, cy = lx + 0.5, ly + 0.5
+            bearing = np.arctan2(cy, cx) - ra
+        else:
+            robot = np.repeat(np.arange(m).repeat(window.size), count)
+            lx = self._face_c[face] - u[robot]
+            ly = self._face_r[face] - v[robot]
+            cx, cy = lx + 0.5, ly + 0.5
+            bearing = np.arctan2(cy, cx) - a0[robot]
+        bearing %= 2 * math.pi
+        dist2 = cx * cx + cy * cy
+
+        # Beams within the angle of the cell's circumscribed circle, asin(h/d) <= h/sqrt(d²-h²)
+        # (all of them when the robot is inside that circle), widened by the spacing tolerance.
+        delta = 2 * math.pi / n
+        h2 = _HALF_DIAG * _HALF_DIAG
+        half = np.where(dist2 > 2 * h2, _HALF_DIAG / np.sqrt(np.maximum(dist2 - h2, h2)), math.pi)
+        half += 2 * _SWEEP_ANGLE_TOL_RAD
+        k_lo = np.ceil((bearing - half) * (1.0 / delta))
+        k_n = np.floor((bearing + half) * (1.0 / delta)) - k_lo + 1.0
+        k_n = np.minimum(np.maximum(k_n, 0.0), n).astype(np.intp)
+        source = np.repeat(np.arange(k_n.size), k_n)
+        beam = _concat_ranges(k_lo.astype(np.intp), k_n) % n
+        if m > 1:
+            beam += robot[source] * n
+
+        # Slab intersection with the cell [lx, lx+1) x [ly, ly+1), t in metres. A beam that
+        # does not move along an axis gets a tiny positive slope there instead, which
+        # reproduces the half-open rule on its fixed coordinate exactly.
+        cos_f = cos.ravel()
+        sin_f = sin.ravel()
+        mx = res / np.where(np.abs(cos_f) < _FLAT_COMPONENT, _FLAT_SLOPE, cos_f)  # m per cell
+        my = res / np.where(np.abs(sin_f) < _FLAT_COMPONENT, _FLAT_SLOPE, sin_f)
+        sx = mx[beam]
+        sy = my[beam]
+        tx_a = lx[source] * sx
+        tx_b = tx_a + sx
+        ty_a = ly[source] * sy
+        ty_b = ty_a + sy
+        t_in = np.maximum(np.minimum(tx_a, tx_b), np.minimum(ty_a, ty_b))
+        t_in = np.maximum(t_in, 0.0)
+        t_out = np.minimum(np.maximum(tx_a, tx_b), np.maximum(ty_a, ty_b))
+        ok = (t_out > t_in) & (t_in < max_r)
+        out = np.full(m * n, np.inf)
+        np.minimum.at(out, beam[ok], t_in[ok])
+        return out.reshape(m, n)
 
     def _cast(self, b: _Beams) -> FloatArray:
         """Exact first-hit distance per beam; see the module docstring for the method."""
@@ -249,14 +427,18 @@ class World:
 
         u0 = (b.x_m - ox) / res + 1.0  # padded-grid coordinates, in cells
         v0 = (b.y_m - oy) / res + 1.0
-        cu = b.cos / res
-        cv = b.sin / res
+        # Components too small to divide by are flat: the beam never leaves that row/column.
+        cos = np.where(np.abs(b.cos) < _FLAT_COMPONENT, 0.0, b.cos)
+        sin = np.where(np.abs(b.sin) < _FLAT_COMPONENT, 0.0, b.sin)
+        cu = cos / res
+        cv = sin / res
         # Exit distance from column c along the beam: (c + w0x) * ax, w0x = [cos > 0] - u0.
-        with np.errstate(divide="ignore"):
-            ax = np.where(b.cos != 0, res / b.cos, 1.0)
-            ay = np.where(b.sin != 0, res / b.sin, 1.0)
-        w0x = np.where(b.cos != 0, (b.cos > 0) - u0, np.inf)
-        w0y = np.where(b.sin != 0, (b.sin > 0) - v0, np.inf)
+        moving_x = cos != 0
+        moving_y = sin != 0
+        ax = res / np.where(moving_x, cos, 1.0)
+        ay = res / np.where(moving_y, sin, 1.0)
+        w0x = np.where(moving_x, (cos > 0) - u0, np.inf)
+        w0y = np.where(moving_y, (sin > 0) - v0, np.inf)
         # Cells are found by truncating a position biased a hair along the beam, so a beam on a
         # cell edge belongs to the cell it moves into (the half-open rule taken in the beam's
         # direction) however little its position changes in floating point.
@@ -266,8 +448,13 @@ class World:
         # Live-beam state, compacted as beams finish: one row per quantity.
         state = np.stack([np.arange(k, dtype=np.float64), np.zeros(k), ub0, vb0, cu, cv])
         state = np.concatenate([state, np.stack([w0x, w0y, ax, ay, b.max_range_m])])
-        # Starts outside the map clip onto the (occupied) border ring.
-        cells = np.stack([np.clip(ub0, 0.0, wp - 1), np.clip(vb0, 0.0, hp - 1)]).astype(np.intp)
+        # The start cell by the exact rule (the bias is for later steps, whose positions may
+        # sit on an edge only up to rounding); starts outside the map clip onto the border ring.
+        c0 = np.floor(np.clip(u0, -1.0, wp))
+        r0 = np.floor(np.clip(v0, -1.0, hp))
+        c0 -= (cu < 0) & (c0 == u0)
+        r0 -= (cv < 0) & (r0 == v0)
+        cells = np.stack([np.clip(c0, 0, wp - 1), np.clip(r0, 0, hp - 1)]).astype(np.intp)
         stride_flat = self._stride_flat
         # Each step crosses at least one cell edge, so this bound is never reached by a beam that
         # is advancing; it only guards against an arithmetic surprise looping forever.
@@ -490,6 +677,44 @@ def _cell_clearance_m(occupied: BoolArray, resolution_m: float) -> FloatArray:
         return np.zeros(occupied.shape)
     edt: FloatArray = ndimage.distance_transform_edt(~grown)
     return edt * resolution_m
+
+
+def _all_finite(arr: FloatArray) -> bool:
+    return bool(np.logical_and.reduce(np.isfinite(arr), axis=None))
+
+
+@lru_cache(maxsize=8)
+def _arange(n: int) -> FloatArray:
+    out = np.arange(n, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _tile_offsets(
+    reach_cells: float, tile_cells: int
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Column and row offsets (q,) of the tiles that can hold a cell within ``reach_cells`` of
+    a point anywhere in the central tile."""
+    k = math.ceil(reach_cells / tile_cells) + 1
+    oc, orow = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1))
+    gap = np.hypot(np.maximum(np.abs(oc) - 1, 0), np.maximum(np.abs(orow) - 1, 0))
+    keep = gap * tile_cells < reach_cells
+    cols, rows = oc[keep].astype(np.intp), orow[keep].astype(np.intp)
+    cols.setflags(write=False)
+    rows.setflags(write=False)
+    return cols, rows
+
+
+def _concat_ranges(
+    first: npt.NDArray[np.intp], count: npt.NDArray[np.intp]
+) -> npt.NDArray[np.intp]:
+    """``concatenate([arange(f, f + c) for f, c in zip(first, count)])`` without the loop."""
+    total = int(np.add.reduce(count))
+    if total == 0:
+        return np.zeros(0, dtype=np.intp)
+    ends = np.cumsum(count)
+    return np.arange(total, dtype=np.intp) - np.repeat(ends - count - first, count)
 
 
 def _toml_str(text: str) -> str:

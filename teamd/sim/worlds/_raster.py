@@ -53,8 +53,8 @@ class Canvas:
         c_hi = min(math.ceil(x_hi / res) - self.col0 + 1, self.width)
         r_lo = max(math.floor(y_lo / res) - self.row0 - 1, 0)
         r_hi = min(math.ceil(y_hi / res) - self.row0 + 1, self.height)
-        xs = (np.arange(c_lo, c_hi) + self.col0 + 0.5) * res
-        ys = (np.arange(r_lo, r_hi) + self.row0 + 0.5) * res
+        xs: FloatArray = (np.arange(c_lo, c_hi, dtype=np.float64) + self.col0 + 0.5) * res
+        ys: FloatArray = (np.arange(r_lo, r_hi, dtype=np.float64) + self.row0 + 0.5) * res
         return slice(r_lo, r_hi), slice(c_lo, c_hi), xs, ys
 
     def axis_box(self, x_lo: float, y_lo: float, x_hi: float, y_hi: float, *, free: bool) -> None:
