@@ -1,8 +1,10 @@
 """How fast the simulator runs: physics + sensors + the simple drive control, no agents.
 
-Runs :func:`teamd.sim.simulation.run_standalone` for several team sizes in both driving modes
-and prints the real-time factor (simulated seconds per wall second; median of the repeats)
-and the wall cost per simulated second, so the growth with the number of robots shows.
+Runs :func:`teamd.sim.simulation.drive_standalone` for several team sizes in both driving
+modes and prints the real-time factor (simulated seconds per wall second; median of the
+repeats) and the wall cost per simulated second, so the growth with the number of robots
+shows: first for the whole loop (simulator + every robot's drive control), then for the
+simulator alone (``Simulation.step``: physics, odometry, LiDAR scans, logging).
 
     .venv/bin/python benchmarks/bench_sim.py                      # 4..64 robots, lavatube
     .venv/bin/python benchmarks/bench_sim.py --robots 64 --duration 120 --repeats 5
@@ -36,6 +38,8 @@ def _one(world_name: str, n: int, mode: str, duration_s: float, seed: int) -> di
         "init_s": init_s,
         "run_s": run_s,
         "factor": duration_s / run_s,
+        "sim_factor": duration_s / sim.busy_s,
+        "sim_ms_per_sim_s": 1e3 * sim.busy_s / duration_s,
         "ms_per_sim_s": 1e3 * run_s / duration_s,
         "rays_per_sim_s": sim.rays_cast / duration_s,
         "scans_per_sim_s": sim.scans_made / duration_s,
@@ -60,7 +64,8 @@ def main() -> None:
     )
     print(
         f"{'mode':<11}{'robots':>7}{'x real time':>13}{'ms/sim s':>10}{'ms/robot/sim s':>16}"
-        f"{'rays/sim s':>12}{'scans/sim s':>13}{'init s':>8}"
+        f"{'sim only x':>12}{'sim ms/sim s':>14}{'rays/sim s':>12}{'scans/sim s':>13}"
+        f"{'init s':>8}"
     )
     for mode in modes:
         for n in sizes:
@@ -70,7 +75,8 @@ def main() -> None:
             med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
             print(
                 f"{mode:<11}{n:>7}{med['factor']:>13.1f}{med['ms_per_sim_s']:>10.1f}"
-                f"{med['ms_per_sim_s'] / n:>16.2f}{med['rays_per_sim_s']:>12.0f}"
+                f"{med['ms_per_sim_s'] / n:>16.2f}{med['sim_factor']:>12.1f}"
+                f"{med['sim_ms_per_sim_s']:>14.1f}{med['rays_per_sim_s']:>12.0f}"
                 f"{med['scans_per_sim_s']:>13.0f}{med['init_s']:>8.2f}",
                 flush=True,
             )

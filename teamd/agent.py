@@ -30,12 +30,13 @@ import numpy as np
 
 from teamd.config import AgentConfig
 from teamd.drive import DriveParams, drive_command
-from teamd.errors import DeviceError, TeamdError, WireError
+from teamd.errors import DeviceError, GeometryError, TeamdError, WireError
 from teamd.grid import GridConfig, OccupancyGrid
 from teamd.io.base import Lidar, MotorBase, RangingRadio, Scan
-from teamd.localize import Localizer, PoseEstimate, select_anchors
+from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, trilaterate
 from teamd.mesh import Mesh, Overflow, Query
-from teamd.tdma_clock import Clock, TdmaSchedule
+from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule
+from teamd.teaminit import RangeMatrix, heading_and_handedness
 from teamd.wire import (
     DropCounter,
     Keys,
@@ -60,6 +61,10 @@ class AgentDevices:
     base: MotorBase
 
 
+_UNKNOWN_VAR_M2 = 1e6  # a position variance that says "not placed yet"
+_MAX_ANCHOR_VAR_M2 = 25.0  # neighbours less certain than 5 m are not used as anchors
+
+
 @dataclass(frozen=True, slots=True)
 class Neighbour:
     robot_id: int
@@ -69,6 +74,17 @@ class Neighbour:
     source: str
     stamp_s: float
     received_s: float
+    mirrored: bool = False
+
+    def in_frame(self, mirrored: bool) -> Neighbour:
+        """This neighbour's coordinates in a frame of the given handedness."""
+        if self.mirrored == mirrored:
+            return self
+        c = self.cov_xy
+        return Neighbour(
+            self.robot_id, (-self.xy[0], self.xy[1]), (c[0], -c[1], -c[2], c[3]), self.moving,
+            self.source, self.stamp_s, self.received_s, mirrored,
+        )  # fmt: skip
 
 
 class NeighbourTable:
@@ -84,7 +100,7 @@ class NeighbourTable:
         c = msg.cov
         self._by_id[msg.robot] = Neighbour(
             msg.robot, (msg.x, msg.y), (c[0], c[1], c[3], c[4]), msg.moving, msg.source,
-            msg.t, received_s,
+            msg.t, received_s, msg.mirrored,
         )  # fmt: skip
 
     def forget(self, robot_id: int) -> None:
@@ -94,17 +110,27 @@ class NeighbourTable:
         return self._by_id.get(robot_id)
 
     def anchors(
-        self, now_s: float, alive: set[int], exclude: int, max_age_s: float
+        self,
+        now_s: float,
+        alive: set[int],
+        exclude: int,
+        max_age_s: float,
+        mirrored: bool = False,
     ) -> list[Neighbour]:
-        """Neighbours usable as instantaneous anchors: alive, standing still, recently heard."""
+        """Neighbours usable as instantaneous anchors: alive, placed, standing still, recently
+        heard; in the caller's handedness."""
         return [
-            n
+            n.in_frame(mirrored)
             for rid, n in sorted(self._by_id.items())
             if rid != exclude
             and rid in alive
             and not n.moving
             and now_s - n.received_s <= max_age_s
+            and n.cov_xy[0] + n.cov_xy[3] <= _MAX_ANCHOR_VAR_M2
         ]
+
+    def any_mirrored(self) -> bool:
+        return any(n.mirrored for n in self._by_id.values())
 
     def __len__(self) -> int:
         return len(self._by_id)
@@ -164,6 +190,7 @@ class AgentCounters:
     scans_integrated: int = 0
     scans_unsynced: int = 0
     scans_skipped_static: int = 0
+    scans_before_init: int = 0
     poses_sent: int = 0
     tiles_sent: int = 0
     queries_served: int = 0
@@ -191,23 +218,50 @@ class Agent:
         self.clock = clock
         self.keys = Keys(config.team)
         pose0 = initial_pose if initial_pose is not None else config.initial_pose
+        # Unknown initial positions: the frame comes from pairwise ranges in the first cycle;
+        # until then the pose is published with an "unknown" covariance so nobody uses it.
+        self.frame_known = pose0 is not None
+        self.heading_known = self.frame_known and config.initial_heading_known
         if pose0 is None:
-            raise TeamdError(
-                f"robot {self.id}: no initial pose; unknown initial positions need the "
-                "pairwise-range initialisation (teamd.init)"
-            )
-        self.localizer = Localizer(pose0, estimator=config.estimator, stamp_s=clock.now())
+            pose0 = (0.0, 0.0, 0.0)
+            cov0 = np.diag([_UNKNOWN_VAR_M2, _UNKNOWN_VAR_M2, math.pi**2])
+        elif not self.heading_known:
+            cov0 = np.diag([0.05**2, 0.05**2, math.pi**2])
+        else:
+            cov0 = None
+        self.localizer = Localizer(
+            pose0, estimator=config.estimator, stamp_s=clock.now(), initial_cov=cov0
+        )
+        self.ready = self.heading_known
+        self.mirrored = False
+        self.bias: RangeBias | None = None
+        self.bias_estimate_m: float | None = None
+        self.init_frame: dict[int, tuple[float, float]] | None = None
+        self.init_heading_rad: float | None = None
         self.grid = OccupancyGrid(GridConfig(resolution_m=config.grid_resolution_m))
         self.history = PoseHistory()
+        # Raw wheel odometry (its own frame): displacements over a ranging round come from
+        # here, free of the jumps fixes put into the estimate's history.
+        self._odo_history = PoseHistory()
         self.history.append(clock.now(), pose0)
         self.neighbours = NeighbourTable()
         self.drops = DropCounter()
         self.counters = AgentCounters()
         members = set(config.team_members) | {self.id}
+        self._matrix = RangeMatrix(sorted(members))
         self.alive: set[int] = {self.id}
         self._expected = members
+        limits = ScheduleLimits(range_samples=config.ranging_samples)
         self.schedule = TdmaSchedule(
-            sorted(members), window_s=config.window_s, buffer_s=config.buffer_s, mode=config.mode
+            sorted(members),
+            window_s=config.window_s,
+            buffer_s=config.buffer_s,
+            mode=config.mode,
+            limits=limits,
+        )
+        # Initialisation always takes turns, even in concurrent mode: anchors must stand still.
+        self._init_schedule = TdmaSchedule(
+            sorted(members), window_s=config.window_s, buffer_s=config.buffer_s, limits=limits
         )
         self.moving = False
         self._latest_scan: Scan | None = None
@@ -243,6 +297,7 @@ class Agent:
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._radio_receive(), name=f"r{self.id}-radio-receive")
+                tg.create_task(self._ranges_receive(), name=f"r{self.id}-ranges-receive")
                 tg.create_task(self._membership(), name=f"r{self.id}-membership")
                 tg.create_task(self._odometry(), name=f"r{self.id}-odometry")
                 tg.create_task(self._tdma_window(), name=f"r{self.id}-tdma-window")
@@ -272,6 +327,22 @@ class Agent:
                 if not isinstance(msg, PoseMsg) or msg.robot == self.id:
                     continue
                 self.neighbours.update(msg, self.clock.now())
+
+    async def _ranges_receive(self) -> None:
+        """The team's initialisation ranges (window 0), for the pairwise-range frame."""
+        sub = self.mesh.subscribe(
+            self.keys.all_ranges(), maxsize=256, overflow=Overflow.DROP_OLDEST
+        )
+        async with sub:
+            async for sample in sub:
+                try:
+                    msg = decode(sample.key, sample.payload, self.keys)
+                except WireError as exc:
+                    self.drops.count(exc)
+                    continue
+                if isinstance(msg, RangesMsg) and msg.window == 0 and msg.robot != self.id:
+                    for o in msg.anchors:
+                        self._matrix.add(msg.robot, o.peer, o.mean_m)
 
     # -- membership ---------------------------------------------------------------------------
     async def _membership(self) -> None:
@@ -307,9 +378,214 @@ class Agent:
                 log.debug("robot %d odometry: %s", self.id, exc)
                 await self.clock.sleep(period)
                 continue
+            self._odo_history.append(odom.stamp_s, (odom.x_m, odom.y_m, odom.theta_rad))
             est = self.localizer.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
             self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
             await self.clock.sleep(period)
+
+    # -- initialisation (paper §III-A) --------------------------------------------------------
+    async def _own_init_window(self, need_s: float) -> float:
+        """Wait for a turn of this robot with at least ``need_s`` left; returns its end."""
+        while True:
+            sched = self._init_schedule.reform(sorted(self.alive | {self.id}), self.clock.now())
+            now = self.clock.now()
+            start_s, end_s = sched.next_window(self.id, now)
+            if start_s > now:
+                await self.clock.sleep_until(start_s)
+            if end_s - self.clock.now() >= need_s:
+                return end_s
+            await self.clock.sleep_until(end_s)
+
+    async def _range_all(self, end_s: float) -> list[tuple[int, float, float, int]]:
+        """Average ranges to every alive robot (it stands still: it is not its turn)."""
+        out = []
+        for peer in sorted(self.alive - {self.id}):
+            if self.clock.now() >= end_s:
+                break
+            r = await self.devices.radio.range(
+                peer, samples=self.config.ranging_samples, timeout_s=None
+            )
+            if r is None:
+                self.counters.ranges_missing += 1
+            else:
+                self.counters.ranges_ok += 1
+                out.append((peer, r.mean_m, r.spread_m, r.n_samples))
+        return out
+
+    def _ranging_time_s(self, n: int) -> float:
+        return n * self.config.ranging_samples / 20.0 + 0.2
+
+    async def _init_frame(self) -> None:
+        """Unknown initial positions: range to everyone, share, and build the frame."""
+        n_peers = len(self.alive) - 1
+        end_s = await self._own_init_window(self._ranging_time_s(n_peers))
+        obs = await self._range_all(end_s)
+        for peer, mean_m, _, _ in obs:
+            self._matrix.add(self.id, peer, mean_m)
+        self.mesh.put(
+            self.keys.ranges(self.id),
+            encode(
+                RangesMsg(
+                    robot=self.id, t=self.clock.now(), window=0, x=0.0, y=0.0, theta=0.0,
+                    anchors=tuple(RangeObs(peer=p, mean_m=m, spread_m=sd, n=k)
+                                  for p, m, sd, k in obs),
+                )
+            ),
+        )  # fmt: skip
+        deadline = self.clock.now() + 3.0 * self._init_schedule.cycle_s
+        while not self._matrix.complete() and self.clock.now() < deadline:
+            await self.clock.sleep(0.2)
+        try:
+            frame = self._matrix.frame()
+        except GeometryError as exc:
+            raise TeamdError(f"robot {self.id}: cannot build the team frame: {exc}") from exc
+        self.init_frame = frame
+        x, y = frame[self.id]
+        if self.neighbours.any_mirrored():
+            self.mirrored, x = True, -x
+        self.localizer.reset(
+            (x, y, 0.0), np.diag([0.1**2, 0.1**2, math.pi**2]), self.clock.now(), "init"
+        )
+        self.frame_known = True
+        log.info("robot %d: team frame from %d pairs: at (%.2f, %.2f)",
+                 self.id, self._matrix.measured_pairs(), x, y)  # fmt: skip
+
+    async def _init_bias(self) -> None:
+        """Known initial positions: estimate the UWB range offset from the known distances."""
+        n_peers = len(self.alive) - 1
+        if n_peers < 1:
+            return
+        end_s = await self._own_init_window(self._ranging_time_s(n_peers))
+        me = self.pose.xy
+        rb = RangeBias(mode=self.config.range_bias if self.config.range_bias != "off" else "global")
+        errs, ses = [], []
+        for peer, mean_m, spread_m, n in await self._range_all(end_s):
+            nb = self.neighbours.get(peer)
+            if nb is None:
+                continue
+            true_m = math.hypot(me[0] - nb.xy[0], me[1] - nb.xy[1])
+            rb.add(self.id, peer, mean_m, true_m)
+            errs.append(mean_m - true_m)
+            ses.append(max(spread_m, 0.02) / math.sqrt(max(n, 1)))
+        if not errs:
+            return
+        rb.fit()
+        b = float(np.median(errs))
+        se = float(np.sqrt(np.mean(np.square(ses))) / math.sqrt(len(errs)))
+        self.bias_estimate_m = b
+        # A correction smaller than its own noise would only add error.
+        if abs(b) > 3.0 * se:
+            self.bias = rb
+        log.info("robot %d: range bias %.3f m (se %.3f m, %s)", self.id, b, se,
+                 "applied" if self.bias else "not significant")  # fmt: skip
+
+    async def _static_fix(self, end_s: float) -> tuple[float, float] | None:
+        anchors = self.neighbours.anchors(
+            self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s, self.mirrored
+        )
+        obs = []
+        for nb in anchors:
+            if self.clock.now() >= end_s:
+                break
+            r = await self.devices.radio.range(
+                nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
+            )
+            if r is not None:
+                obs.append((nb.xy, self._unbiased(nb.robot_id, r.mean_m), r.spread_m, r.n_samples))
+        if len(obs) < 3:
+            return None
+        fix = trilaterate(
+            np.array([o[0] for o in obs]),
+            np.array([o[1] for o in obs]),
+            np.array([max(o[2], 0.02) / math.sqrt(o[3]) for o in obs]),
+            method="wls",
+            prior=self.pose.xy,
+        )
+        return (float(fix.position[0]), float(fix.position[1]))
+
+    async def _drive_odom(self, v_mps: float, w_radps: float, dist_m: float, turn_rad: float,
+                          end_s: float) -> float:  # fmt: skip
+        """Drive until odometry shows ``dist_m`` or ``turn_rad``; returns the odometry turn."""
+        base = self.devices.base
+        o0 = await base.read_odometry(timeout_s=None)
+        turned = 0.0
+        try:
+            while self.clock.now() < end_s:
+                await base.set_velocity(v_mps, w_radps)
+                await self.clock.sleep(0.05)
+                o = await base.read_odometry(timeout_s=None)
+                turned = math.atan2(math.sin(o.theta_rad - o0.theta_rad),
+                                    math.cos(o.theta_rad - o0.theta_rad))  # fmt: skip
+                if dist_m > 0 and math.hypot(o.x_m - o0.x_m, o.y_m - o0.y_m) >= dist_m:
+                    break
+                if turn_rad > 0 and abs(turned) >= turn_rad:
+                    break
+        finally:
+            await base.stop()
+        return turned
+
+    async def _init_move(
+        self, v_mps: float, w_radps: float, dist_m: float, turn_rad: float, need_s: float
+    ) -> float:
+        end_s = await self._own_init_window(need_s)
+        self.moving = True
+        try:
+            return await self._drive_odom(v_mps, w_radps, dist_m, turn_rad, end_s)
+        finally:
+            self.moving = False
+
+    async def _init_heading(self) -> None:
+        """Unknown heading: an L-shaped move, trilaterated at its corners (paper §III-A)."""
+        d = self.config.init_move_m
+        v = min(0.15, self.devices.base.max_v_mps)
+        leg_s = d / v + 0.5
+        fix_s = self._ranging_time_s(max(len(self.alive) - 1, 3))
+        turn_s = (math.pi / 2) / 1.2 + 0.5
+        for _attempt in range(3):
+            # Each step waits for a turn of this robot with enough time left for it; the robot
+            # stands still between steps, so a fix may come a window after its move.
+            if self.neighbours.any_mirrored() and not self.mirrored:
+                self._adopt_mirror()
+            p0 = (self.pose.x_m, self.pose.y_m)
+            await self._init_move(v, 0.0, d, 0.0, leg_s)
+            p1 = await self._static_fix(await self._own_init_window(fix_s))
+            turn = await self._init_move(0.0, 1.2, 0.0, math.pi / 2, turn_s)
+            await self._init_move(v, 0.0, d, 0.0, leg_s)
+            p2 = await self._static_fix(await self._own_init_window(fix_s))
+            if p1 is None or p2 is None or turn < 0.5:
+                log.warning("robot %d: heading init move not trilaterated; retrying", self.id)
+                continue
+            heading, mirrored = heading_and_handedness(p0, p1, p2, turn)
+            if mirrored:
+                self._adopt_mirror()
+                p2 = (-p2[0], p2[1])
+            self.init_heading_rad = heading
+            self.localizer.reset(
+                (p2[0], p2[1], heading), np.diag([0.05**2, 0.05**2, 0.05**2]),
+                self.clock.now(), "init",
+            )  # fmt: skip
+            self.heading_known = True
+            log.info("robot %d: heading %.3f rad from the L-move%s", self.id, heading,
+                     " (frame mirrored)" if mirrored else "")  # fmt: skip
+            return
+        raise TeamdError(f"robot {self.id}: could not determine its heading after 3 attempts")
+
+    def _adopt_mirror(self) -> None:
+        """Reflect this robot's estimate into the mirrored (x -> -x) team frame."""
+        if self.mirrored:
+            return
+        p = self.pose
+        cov = np.asarray(p.covariance, dtype=np.float64).copy()
+        cov[0, 1] = cov[1, 0] = -cov[0, 1]
+        cov[0, 2] = cov[2, 0] = -cov[0, 2]
+        self.localizer.reset((-p.x_m, p.y_m, math.pi - p.theta_rad), cov, self.clock.now(),
+                             "init")  # fmt: skip
+        self.mirrored = True
+
+    def _unbiased(self, peer: int, range_m: float) -> float:
+        if self.bias is None:
+            return range_m
+        return float(self.bias.correct(self.id, peer, range_m))
 
     # -- TDMA window (Algorithm 1 lines 4-8) --------------------------------------------------
     async def _wait_for_team(self) -> None:
@@ -320,6 +596,13 @@ class Agent:
 
     async def _tdma_window(self) -> None:
         await self._wait_for_team()
+        if not self.frame_known:
+            await self._init_frame()
+        elif self.config.range_bias != "off":
+            await self._init_bias()
+        if not self.heading_known:
+            await self._init_heading()
+        self.ready = True
         while True:
             sched = self.schedule
             now = self.clock.now()
@@ -377,12 +660,12 @@ class Agent:
         moved while they were taken (UWBRange takes 0.5 s per anchor). The other estimators
         first bring every range to one instant with the odometry displacement since the middle
         of its sampling (first order: r(t1) = r(t0) + u·(p(t1) - p(t0)), u the unit vector from
-        the anchor), and the EKF applies each range as soon as it arrives.
+        the anchor). The EKF also takes rounds of fewer than 3 ranges (a partial update).
         """
-        per_reading = self.config.estimator == "ekf"
+        partial_ok = self.config.estimator == "ekf"
         while self.clock.now() < end_s:
             anchors = self._choose_anchors()
-            if len(anchors) < 3 and not per_reading:
+            if len(anchors) < 3 and not partial_ok:
                 self.counters.fallbacks += 1
                 await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
                 continue
@@ -402,18 +685,16 @@ class Agent:
                     self.counters.ranges_missing += 1
                     continue
                 self.counters.ranges_ok += 1
-                o = _Obs(nb, reading.mean_m, reading.spread_m, reading.n_samples,
+                o = _Obs(nb, self._unbiased(nb.robot_id, reading.mean_m), reading.spread_m,
+                         reading.n_samples,
                          0.5 * (t_start + reading.stamp_s), reading.stamp_s)  # fmt: skip
-                if per_reading:
-                    self._apply_ranges([o])
-                else:
-                    obs.append(o)
+                obs.append(o)
             if obs:
                 self._apply_ranges(obs)
 
     def _choose_anchors(self) -> list[Neighbour]:
         cands = self.neighbours.anchors(
-            self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s
+            self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s, self.mirrored
         )
         if len(cands) <= 3:
             return cands
@@ -426,16 +707,21 @@ class Agent:
         """The range ``o`` as it would read at ``t_to``, from the odometry-driven pose history."""
         if self.config.estimator == "paper":
             return o.mean_m
-        p0 = self.history.at(o.t_mid_s, 0.25)
-        p1 = self.history.at(t_to, 0.25)
-        if p0 is None or p1 is None:
+        q0 = self._odo_history.at(o.t_mid_s, 0.25)
+        q1 = self._odo_history.at(t_to, 0.25)
+        if q0 is None or q1 is None:
             return o.mean_m
+        # odometry displacement, rotated from the odometry frame into the team frame
+        rot = self.pose.theta_rad - q1[2]
+        c, s_ = math.cos(rot), math.sin(rot)
+        ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
+        mx, my = c * ddx - s_ * ddy, s_ * ddx + c * ddy
         ax, ay = o.nb.xy
-        dx, dy = p1[0] - ax, p1[1] - ay
+        dx, dy = self.pose.x_m - ax, self.pose.y_m - ay
         d = math.hypot(dx, dy)
         if d < 1e-6:
             return o.mean_m
-        return max(0.0, o.mean_m + (dx * (p1[0] - p0[0]) + dy * (p1[1] - p0[1])) / d)
+        return max(0.0, o.mean_m + (dx * mx + dy * my) / d)
 
     def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
         stamp = max(o.stamp_s for o in obs)
@@ -486,6 +772,9 @@ class Agent:
                 continue
             self.counters.scans += 1
             self._latest_scan = scan
+            if not self.ready:
+                self.counters.scans_before_init += 1
+                continue
             pose = self.history.at(scan.stamp_s, tol)
             if pose is None:
                 self.counters.scans_unsynced += 1
@@ -523,6 +812,7 @@ class Agent:
             n_anchors=p.n_anchors,
             seq=self._pose_seq,
             moving=self.moving,
+            mirrored=self.mirrored,
         )
 
     async def _publish_pose(self) -> None:

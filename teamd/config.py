@@ -68,6 +68,13 @@ class AgentConfig(_Strict):
     # Known initial pose in the team frame (x_m, y_m, theta_rad); None: the frame comes from
     # pairwise ranges (paper §III-A).
     initial_pose: tuple[float, float, float] | None = None
+    # False: the heading of initial_pose is unknown; the robot finds it (and, with unknown
+    # positions, the frame's handedness) from a short L-shaped move (paper §III-A).
+    initial_heading_known: bool = True
+    init_move_m: Annotated[float, Field(gt=0.05, le=2.0)] = 0.3
+    # With known initial positions: estimate a UWB range offset from the known distances in the
+    # first window and subtract it afterwards (paper §III-A "sensor auto-calibration").
+    range_bias: Literal["off", "global", "pair"] = "global"
     target_heading_rad: float = 0.0
     waypoints: tuple[tuple[float, float], ...] = ()
     team_members: tuple[int, ...] = ()

@@ -20,6 +20,7 @@ commands ``(0, 0)`` when ``TdmaSchedule.is_moving`` is false.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Annotated
 
@@ -146,23 +147,39 @@ def drive_command(
     return float(v), float(w)
 
 
+@functools.lru_cache(maxsize=8)
+def _offsets_by_preference(n_candidates: int) -> FloatArray:
+    """Candidate offsets from the target, best first: smaller turns, then left before right."""
+    step = 2.0 * math.pi / n_candidates
+    offsets = np.arange(n_candidates, dtype=np.float64) * step
+    offsets = np.where(offsets >= math.pi, offsets - 2.0 * math.pi, offsets)
+    cost = np.abs(offsets) + 1e-9 * (offsets < 0)
+    out: FloatArray = offsets[np.argsort(cost, kind="stable")]
+    out.setflags(write=False)
+    return out
+
+
 def _best_free_direction(
     points_xy: FloatArray, target_rad: float, half_width_m: float, p: DriveParams
 ) -> float | None:
-    """The free direction (robot frame) closest to the target, None when none is free."""
-    step = 2.0 * math.pi / p.n_candidates
-    # Candidates on a grid anchored at the target, so "straight to target" is always one.
-    offsets = np.arange(p.n_candidates, dtype=np.float64) * step
-    offsets = np.where(offsets >= math.pi, offsets - 2.0 * math.pi, offsets)
-    candidates = (target_rad + offsets + math.pi) % (2.0 * math.pi) - math.pi
-    free_m = corridor_clearance(points_xy, candidates, half_width_m)
-    clear = free_m - p.robot_radius_m >= p.safety_distance_m
-    if not clear.any():
-        return None
-    # Of two mirror-image offsets the left one wins, so the choice is the same from scan to
-    # scan (the controller keeps no state to hold it otherwise).
-    cost = np.where(clear, np.abs(offsets) + 1e-9 * (offsets < 0), np.inf)
-    return float(candidates[int(np.argmin(cost))])
+    """The free direction (robot frame) closest to the target, None when none is free.
+
+    Candidates sit on a grid anchored at the target, so "straight to target" is always one.
+    Of two mirror-image offsets the left one wins, so the choice is the same from scan to
+    scan (the controller keeps no state to hold it otherwise). They are tried best first in
+    growing chunks: a robot usually needs only a small detour, and the first chunk holding a
+    free direction holds the best one.
+    """
+    offsets = _offsets_by_preference(p.n_candidates)
+    lo = 0
+    for hi in (9, 33, offsets.size):
+        chunk = (target_rad + offsets[lo:hi] + math.pi) % (2.0 * math.pi) - math.pi
+        free_m = corridor_clearance(points_xy, chunk, half_width_m)
+        clear = np.flatnonzero(free_m - p.robot_radius_m >= p.safety_distance_m)
+        if clear.size:
+            return float(chunk[clear[0]])
+        lo = hi
+    return None
 
 
 def drive_commands(

@@ -32,7 +32,7 @@ from teamd.grid import OccupancyGrid, compare_maps
 from teamd.mapio import write_map_server
 from teamd.mesh import Mesh, MeshSettings, free_tcp_port
 from teamd.sim.simulation import SimParams, Simulation
-from teamd.sim.world import World, load_world
+from teamd.sim.world import RobotStart, World, load_world
 from teamd.sink import Sink
 from teamd.tdma_clock import Clock, ScaledClock
 
@@ -59,6 +59,9 @@ class MissionSettings(BaseModel):
     sample_hz: float = Field(2.0, gt=0)
     sim: SimParams | None = None
     write_logs: bool = True
+    # known: start poses given (range-bias calibration); heading: positions known, headings
+    # found by an L-move; unknown: the frame from pairwise ranges too (paper §III-A).
+    init: Literal["known", "heading", "unknown"] = "known"
 
 
 @dataclass
@@ -69,6 +72,70 @@ class MissionResult:
 
 def _truth_pose_err(est: tuple[float, float], true: tuple[float, float]) -> float:
     return math.hypot(est[0] - true[0], est[1] - true[1])
+
+
+_Row = tuple[float, int, float, float, float, float, float, float, str]
+
+
+@dataclass(frozen=True)
+class FrameAlignment:
+    """Team frame -> world: p_world = R @ p_team + t (R may include a reflection)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, x: float, y: float) -> tuple[float, float]:
+        p = self.R @ np.array([x, y]) + self.t
+        return float(p[0]), float(p[1])
+
+    def as_dict(self) -> dict[str, object]:
+        return {"R": self.R.tolist(), "t": self.t.tolist()}
+
+
+def frame_alignment(agent: Agent, starts: dict[int, RobotStart]) -> FrameAlignment:
+    """The rigid transform (with reflection, as the frame's handedness is resolved later by
+    motion) that best maps the pairwise-range frame onto the true start positions (Kabsch)."""
+    assert agent.init_frame is not None
+    ids = sorted(agent.init_frame)
+    P = np.array([agent.init_frame[i] for i in ids], dtype=np.float64)
+    if agent.mirrored:
+        P[:, 0] = -P[:, 0]
+    Q = np.array([(starts[i].x_m, starts[i].y_m) for i in ids], dtype=np.float64)
+    pc, qc = P.mean(axis=0), Q.mean(axis=0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    R = (U @ Vt).T
+    return FrameAlignment(R, qc - R @ pc)
+
+
+def _aligned_row(r: _Row, a: FrameAlignment) -> _Row:
+    ex, ey = a.apply(r[5], r[6])
+    h = a.R @ np.array([math.cos(r[7]), math.sin(r[7])])
+    return (r[0], r[1], r[2], r[3], r[4], ex, ey, math.atan2(h[1], h[0]), r[8])
+
+
+def align_grid(grid: OccupancyGrid, a: FrameAlignment) -> OccupancyGrid:
+    """Resample a team-frame grid into the world frame (nearest cell) for comparison."""
+    from scipy.ndimage import affine_transform
+
+    dense, (ox, oy) = grid.to_dense()
+    res = grid.config.resolution_m
+    h, w = dense.shape
+    corners = np.array(
+        [[ox, oy], [ox + w * res, oy], [ox, oy + h * res], [ox + w * res, oy + h * res]]
+    )
+    wc = (a.R @ corners.T).T + a.t
+    lo, hi = wc.min(axis=0), wc.max(axis=0)
+    W, H = math.ceil((hi[0] - lo[0]) / res), math.ceil((hi[1] - lo[1]) / res)
+    # output index (row, col) -> world (x, y) -> team (x, y) -> input index (row, col)
+    Rinv = a.R.T
+    M = np.zeros((2, 2))
+    M[0, 0], M[0, 1] = Rinv[1, 1], Rinv[1, 0]
+    M[1, 0], M[1, 1] = Rinv[0, 1], Rinv[0, 0]
+    centre_w = lo + 0.5 * res
+    team0 = Rinv @ (centre_w - a.t)
+    offset = np.array([(team0[1] - oy) / res - 0.5, (team0[0] - ox) / res - 0.5])
+    out = affine_transform(dense, M, offset=offset, output_shape=(H, W), order=0, cval=0.0)
+    return OccupancyGrid.from_dense(out, (float(lo[0]), float(lo[1])), grid.config)
 
 
 class _Recorder:
@@ -210,7 +277,8 @@ async def mission(s: MissionSettings) -> MissionResult:
                 mode=s.mode,
                 window_s=s.window_s,
                 estimator=s.estimator,
-                initial_pose=(st.x_m, st.y_m, st.theta_rad),
+                initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
+                initial_heading_known=s.init == "known",
                 target_heading_rad=st.target_heading_rad,
                 waypoints=st.waypoints,
                 team_members=tuple(ids),
@@ -254,7 +322,32 @@ async def mission(s: MissionSettings) -> MissionResult:
         wall_s = time.monotonic() - wall0
 
     write_truth(world, out / "truth.yaml")
-    with open(out / "trajectories.csv", "w", newline="") as f:
+    align = None
+    if s.init == "unknown" and agents[0].init_frame is not None:
+        align = frame_alignment(agents[0], starts)
+        rec.rows = [_aligned_row(r, align) for r in rec.rows]
+    await asyncio.to_thread(_write_csv, out / "trajectories.csv", rec.rows)
+    if s.write_logs:
+        sim.log.save(out / "logs")
+    merged = sink.merged_grid()
+    if align is not None:
+        merged = align_grid(merged, align)
+    metrics: dict[str, object] = {
+        "settings": json.loads(s.model_dump_json()),
+        "world": world.name,
+        "duration_s": duration_s,
+        "wall_s": wall_s,
+        "frame_alignment": None if align is None else align.as_dict(),
+        "localization": _loc_metrics(rec.rows),
+        "map": map_metrics(merged, world),
+        "agents": {str(a.id): a.status() for a in agents},
+        "sink": sink.status(),
+    }
+    return _finish(metrics, out, wall_s)
+
+
+def _write_csv(path: Path, rows: list[_Row]) -> None:
+    with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
             [
@@ -269,21 +362,11 @@ async def mission(s: MissionSettings) -> MissionResult:
                 "source",
             ]
         )
-        for row in rec.rows:
+        for row in rows:
             w.writerow([f"{row[0]:.3f}", row[1], *(f"{v:.4f}" for v in row[2:8]), row[8]])
-    if s.write_logs:
-        sim.log.save(out / "logs")
-    merged = sink.merged_grid()
-    metrics: dict[str, object] = {
-        "settings": json.loads(s.model_dump_json()),
-        "world": world.name,
-        "duration_s": duration_s,
-        "wall_s": wall_s,
-        "localization": _loc_metrics(rec.rows),
-        "map": map_metrics(merged, world),
-        "agents": {str(a.id): a.status() for a in agents},
-        "sink": sink.status(),
-    }
+
+
+def _finish(metrics: dict[str, object], out: Path, wall_s: float) -> MissionResult:
     loc = metrics["localization"]
     assert isinstance(loc, dict)
     metrics["summary"] = {

@@ -1,116 +1,354 @@
 """The data sink daemon: subscribes to every robot's poses and tiles, validates, merges, persists.
 
-- Every message is decoded by ``teamd.wire`` and dropped (and counted by reason) when invalid.
-- Tiles go into a :class:`teamd.grid.MergedGrid`, which is idempotent per (robot, tile, version),
-  so at-least-once delivery over the mesh (duplicates, reordering) is harmless.
-- What it holds is persisted atomically per (robot, tile) in ``state_dir``; a restart resumes
-  from there. On start, and whenever a robot (re)appears, the sink asks that robot's queryable
-  for the tiles newer than it holds.
-- It writes the merged map (ROS map_server YAML + PGM, and a PNG with each robot's trajectory)
-  every ``write_period_s``, and a status (robots alive, last pose and source, map area, rates,
-  drops) every ``status_period_s``.
+- Every message is decoded by :mod:`teamd.wire` and dropped (counted by reason) when invalid:
+  malformed msgpack, another schema version, NaN or inf, an oversized tile, a robot id or tile
+  index that disagrees with the key, a tile of another grid (cells or resolution), tile bytes
+  that do not inflate. Nothing a peer sends can raise out of :meth:`Sink.handle`.
+- Tiles go into a :class:`teamd.grid.MergedGrid`: per (robot, tile) the highest version wins,
+  so the map is the same whatever the order of arrival and however many duplicates (the mesh
+  delivers at least once).
+- The fused map is kept incrementally: only tiles whose fused value changed are re-fused,
+  clamped and counted, so the status (explored area) costs nothing per tick and the outputs
+  are built from the fused tiles without re-fusing the map. Outputs are rendered in a worker
+  thread from a snapshot taken on the loop.
+- Received tiles are persisted in batches by :class:`TileStore` (see there for the format);
+  a restart resumes from ``state_dir``. On start, and whenever a robot (re)appears, the sink
+  queries that robot's map queryable for the tiles newer than it holds.
+
+Durability, precisely: a tile the sink applied is on disk (fsynced) at most
+``persist_period_s`` (real time) later, and at once on a clean exit. A crash can lose the
+tiles of that last interval *from disk*; they are not lost to the map, because on restart the
+liveliness watch reports every robot present and the sink asks each for every tile newer
+than the versions it reloaded, and a robot that is away is asked again when it reappears. A
+tile is lost only if the sink crashes and the robot that made it never comes back.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
+import math
 import os
-import time
+import threading
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Final
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 
+from teamd import png
 from teamd.config import SinkConfig
-from teamd.errors import WireError
-from teamd.grid import GridConfig, MergedGrid, OccupancyGrid
+from teamd.errors import MeshError, WireError
+from teamd.grid import GridConfig, MergedGrid, OccupancyGrid, TileKey
 from teamd.mesh import Mesh, Overflow
 from teamd.tdma_clock import Clock
-from teamd.wire import DropCounter, DropReason, Keys, PoseMsg, TileMsg, TileRequest, decode, encode
+from teamd.wire import (
+    MAX_HAVE_ENTRIES,
+    DropCounter,
+    DropReason,
+    InvalidMessage,
+    Keys,
+    PoseMsg,
+    TileMsg,
+    TileRequest,
+    decode,
+    encode,
+    tile_id,
+)
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RobotView", "Sink", "TileStore"]
+__all__ = ["RobotView", "Sink", "SinkCounters", "TileRecord", "TileStore"]
+
+TileRecord = tuple[int, TileKey, int, bytes]
+"""``(robot, (tx, ty), version, data)``: one robot tile as received (``data`` = TileMsg.data)."""
+
+STATE_FORMAT: Final = "teamd-sink-state"
+STATE_VERSION: Final = 1
+_SNAPSHOT: Final = "snapshot.tiles"
+_SEGMENT_PREFIX: Final = "seg-"
+_SUFFIX: Final = ".tiles"
+_COMPACT_MIN_BYTES: Final = 1 << 20
+
+# A standing robot publishes the same pose at 10 Hz; the trajectory keeps a point when the
+# robot moved this far or this long passed, so a 25-minute mission stays a few thousand points.
+_TRAJ_STEP_M: Final = 0.02
+_TRAJ_STEP_S: Final = 5.0
+_FETCH_TIMEOUT_S: Final = 10.0
 
 
-@dataclass
-class RobotView:
-    robot_id: int
-    alive: bool = False
-    last_pose: PoseMsg | None = None
-    poses: int = 0
-    tiles: int = 0
-    trajectory: deque[tuple[float, float, float]] = field(
-        default_factory=lambda: deque(maxlen=20000)
-    )
+# --------------------------------------------------------------------------------------------
+# persistence
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, data: bytes, *, durable: bool) -> None:
+    """Write ``data`` to ``path`` so a reader sees the old file or the whole new one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    if durable:
+        _fsync_dir(path.parent)
+
+
+def _latest(records: Iterable[TileRecord]) -> dict[tuple[int, TileKey], tuple[int, bytes]]:
+    """The highest version of each (robot, tile); equal versions keep the first seen, as the
+    merge does."""
+    out: dict[tuple[int, TileKey], tuple[int, bytes]] = {}
+    for robot, key, version, data in records:
+        held = out.get((robot, key))
+        if held is None or version > held[0]:
+            out[(robot, key)] = (version, data)
+    return out
 
 
 class TileStore:
-    """Per-(robot, tile) files written atomically (temp file, fsync, rename).
+    """The tiles a sink holds, on disk: batched, crash-safe, replayable in any order.
 
-    Layout: ``<state_dir>/robot_<id>/<tx>_<ty>.tile``, each a msgpack map
-    ``{"version": int, "data": bytes}``. A torn write leaves the old file in place.
+    Layout of ``root``::
+
+        snapshot.tiles        compacted records
+        seg-<n>.tiles         one batch each, n = 000000000001, 000000000002, ...
+
+    Every file is one msgpack map ``{"format": "teamd-sink-state", "v": 1, "tiles": [[robot,
+    tx, ty, version, data], ...]}``. A file is written whole under a temporary name, fsynced,
+    renamed into place and the directory fsynced, so it exists complete or not at all: one
+    fsync per batch, not per tile. Because the sink keeps the highest version of each (robot,
+    tile), records are idempotent and commutative, so :meth:`load` needs no ordering between
+    files. Once the segments outweigh the snapshot (and 1 MiB), :meth:`append` folds them into
+    a new snapshot; each byte is thus rewritten a bounded number of times on average.
+
+    Writers are serialised by a lock (the persister's worker thread and a final flush may
+    overlap on exit). Reading a live sink's directory (``teamd export``) is safe, since files
+    are only ever replaced whole.
     """
 
     def __init__(self, root: Path) -> None:
         self.root = root
         root.mkdir(parents=True, exist_ok=True)
+        self.unreadable = 0
+        self._lock = threading.Lock()
+        seqs = [self._seq_of(p) for p in self._segments()]
+        self._next_seq = max(seqs, default=0) + 1
 
-    def save(self, robot: int, tkey: tuple[int, int], version: int, data: bytes) -> None:
-        d = self.root / f"robot_{robot}"
-        d.mkdir(exist_ok=True)
-        final = d / f"{tkey[0]}_{tkey[1]}.tile"
-        tmp = final.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            f.write(msgpack.packb({"version": version, "data": data}))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
+    @staticmethod
+    def _seq_of(path: Path) -> int:
+        return int(path.name[len(_SEGMENT_PREFIX) : -len(_SUFFIX)])
 
-    def load(self) -> list[tuple[int, tuple[int, int], int, bytes]]:
+    def _segments(self) -> list[Path]:
         out = []
-        for d in sorted(self.root.glob("robot_*")):
-            try:
-                robot = int(d.name.removeprefix("robot_"))
-            except ValueError:
-                continue
-            for f in sorted(d.glob("*.tile")):
-                try:
-                    tx, ty = (int(v) for v in f.stem.split("_"))
-                    rec = msgpack.unpackb(f.read_bytes())
-                    out.append((robot, (tx, ty), int(rec["version"]), bytes(rec["data"])))
-                except (ValueError, KeyError, TypeError, msgpack.UnpackException) as exc:
-                    log.warning("sink state: skipping unreadable %s: %s", f, exc)
+        for p in self.root.glob(f"{_SEGMENT_PREFIX}*{_SUFFIX}"):
+            digits = p.name[len(_SEGMENT_PREFIX) : -len(_SUFFIX)]
+            if digits.isdigit():
+                out.append(p)
+        return sorted(out, key=self._seq_of)
+
+    @property
+    def segment_count(self) -> int:
+        return len(self._segments())
+
+    def _read(self, path: Path) -> list[TileRecord]:
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            self.unreadable += 1
+            log.warning("sink state: cannot read %s: %s", path, exc)
+            return []
+        try:
+            doc = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+            if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
+                raise ValueError("not a teamd sink state file")
+            if doc.get("v") != STATE_VERSION:
+                raise ValueError(f"state version {doc.get('v')!r}, expected {STATE_VERSION}")
+            out: list[TileRecord] = []
+            for rec in doc["tiles"]:
+                robot, tx, ty, version, data = rec
+                if not all(type(v) is int for v in (robot, tx, ty, version)):
+                    raise ValueError(f"record {rec[:4]!r} is not integers")
+                if not isinstance(data, bytes):
+                    raise ValueError("record data is not bytes")
+                out.append((robot, (tx, ty), version, data))
+        except Exception as exc:  # msgpack raises several unrelated types; all mean unreadable
+            self.unreadable += 1
+            log.warning("sink state: skipping unreadable %s: %s", path, exc)
+            return []
         return out
+
+    def _write(self, path: Path, records: Iterable[TileRecord]) -> int:
+        doc = {
+            "format": STATE_FORMAT,
+            "v": STATE_VERSION,
+            "tiles": [[r, k[0], k[1], v, d] for r, k, v, d in records],
+        }
+        data: bytes = msgpack.packb(doc, use_bin_type=True)
+        _atomic_write(path, data, durable=True)
+        return len(data)
+
+    def load(self) -> list[TileRecord]:
+        """The latest version of every (robot, tile) held, sorted by robot and tile."""
+        files = [self.root / _SNAPSHOT, *self._segments()]
+        latest = _latest(rec for path in files for rec in self._read(path))
+        return [(r, k, v, d) for (r, k), (v, d) in sorted(latest.items())]
+
+    def append(self, records: Sequence[TileRecord]) -> Path | None:
+        """Persist one batch durably (compacting when due); returns the segment written."""
+        if not records:
+            return None
+        with self._lock:
+            return self._append_locked(records)
+
+    def _append_locked(self, records: Sequence[TileRecord]) -> Path:
+        path = self.root / f"{_SEGMENT_PREFIX}{self._next_seq:012d}{_SUFFIX}"
+        self._next_seq += 1
+        self._write(path, records)
+        snapshot = self.root / _SNAPSHOT
+        snap_bytes = snapshot.stat().st_size if snapshot.exists() else 0
+        seg_bytes = sum(p.stat().st_size for p in self._segments())
+        if seg_bytes > max(snap_bytes, _COMPACT_MIN_BYTES):
+            self._compact_locked()
+        return path
+
+    def compact(self) -> int:
+        """Fold every segment into the snapshot; returns the records in the new snapshot."""
+        with self._lock:
+            return self._compact_locked()
+
+    def _compact_locked(self) -> int:
+        segments = self._segments()
+        records = self.load()
+        self._write(self.root / _SNAPSHOT, records)
+        # The new snapshot holds everything the old files did, so they can go; a crash in
+        # between leaves duplicates, which load() folds away.
+        for p in segments:
+            p.unlink(missing_ok=True)
+        for p in self.root.glob(".*.tmp"):
+            p.unlink(missing_ok=True)  # left by a crash mid-write; we are the only writer
+        return len(records)
+
+
+# --------------------------------------------------------------------------------------------
+# the sink
+
+
+@dataclass
+class RobotView:
+    """What the sink knows of one robot."""
+
+    robot_id: int
+    alive: bool = False
+    last_pose: PoseMsg | None = None
+    poses: int = 0
+    tiles: int = 0
+    pose_bytes: int = 0
+    tile_bytes: int = 0
+    appearances: int = 0
+    trajectory: deque[tuple[float, float, float]] = field(
+        default_factory=lambda: deque(maxlen=20000)
+    )  # (t_s, x_m, y_m), thinned to _TRAJ_STEP_M / _TRAJ_STEP_S
+
+
+@dataclass
+class SinkCounters:
+    poses: int = 0
+    tiles: int = 0
+    tiles_applied: int = 0
+    tiles_duplicate: int = 0
+    fetches: int = 0
+    fetch_failures: int = 0
+    tiles_fetched: int = 0
+    persist_batches: int = 0
+    tiles_persisted: int = 0
+    persist_errors: int = 0
+    writes: int = 0
+    write_errors: int = 0
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """What the output writer needs, taken on the loop so the worker thread shares nothing."""
+
+    tiles: dict[TileKey, npt.NDArray[np.float32]]
+    trajectories: dict[str, npt.NDArray[np.float64]]
 
 
 class Sink:
-    """The data sink: ``async with Mesh(...) as mesh: await Sink(cfg, mesh, clock).run()``."""
+    """The data sink: ``async with Mesh(cfg.mesh) as mesh: await Sink(cfg, mesh, clock).run()``.
 
-    def __init__(self, config: SinkConfig, mesh: Mesh, clock: Clock) -> None:
+    ``persist_period_s`` (real seconds) bounds how long an applied tile waits for the disk.
+    Map outputs are written every ``config.write_period_s`` real seconds when anything changed
+    (a human watches them; at a simulation speed-up they would otherwise be rewritten many
+    times a second); the status is published every ``config.status_period_s`` of team time.
+    """
+
+    def __init__(
+        self,
+        config: SinkConfig,
+        mesh: Mesh,
+        clock: Clock,
+        *,
+        persist_period_s: float = 2.0,
+    ) -> None:
+        if not (math.isfinite(persist_period_s) and persist_period_s > 0):
+            raise ValueError(f"persist_period_s must be > 0, got {persist_period_s}")
         self.config = config
         self.mesh = mesh
         self.clock = clock
+        self.persist_period_s = persist_period_s
         self.keys = Keys(config.team)
         self.merged = MergedGrid(GridConfig(resolution_m=config.grid_resolution_m))
         self.robots: dict[int, RobotView] = {}
         self.drops = DropCounter()
+        self.counters = SinkCounters()
         self.store = TileStore(config.state_dir) if config.state_dir else None
-        self._rx_poses = 0
-        self._rx_tiles = 0
+        # Fused tiles with any evidence and their count of non-zero cells, kept up to date
+        # from the merge's dirty set (explored area without re-fusing the map).
+        self._fused: dict[TileKey, npt.NDArray[np.float32]] = {}
+        self._fused_cells: dict[TileKey, int] = {}
+        self._explored_cells = 0
+        self._unsaved: dict[tuple[int, TileKey], tuple[int, bytes]] = {}
+        self._generation = 0  # bumps on anything the outputs show
+        self._written_generation = -1
+        self._fetching: set[int] = set()
+        self._refetch: set[int] = set()
         self._rates: dict[str, float] = {"poses_per_s": 0.0, "tiles_per_s": 0.0}
-        self._queries: set[asyncio.Task[int]] = set()
-        self.tiles_applied = 0
-        self.tiles_duplicate = 0
         if self.store is not None:
-            for robot, tkey, version, data in self.store.load():
-                self.merged.apply(str(robot), tkey, version, data)
+            records = self.store.load()
+            for robot, tkey, version, data in records:
+                try:
+                    self.merged.apply(str(robot), tkey, version, data)
+                except WireError as exc:
+                    self.drops.count(exc, DropReason.TILE_DATA)
+                    continue
                 self._view(robot)
-            log.info("sink: resumed %d tiles from %s", len(self.store.load()), config.state_dir)
+            self._refresh()
+            log.info("sink: resumed %d tiles from %s", len(records), config.state_dir)
+
+    @property
+    def tiles_applied(self) -> int:
+        return self.counters.tiles_applied
+
+    @property
+    def tiles_duplicate(self) -> int:
+        return self.counters.tiles_duplicate
 
     def _view(self, robot: int) -> RobotView:
         v = self.robots.get(robot)
@@ -118,50 +356,106 @@ class Sink:
             v = self.robots[robot] = RobotView(robot)
         return v
 
-    # -- handling (pure of I/O apart from the store; tests call these directly too) ----------
+    # -- handling (pure of I/O; tests call it directly) -----------------------------------------
     def handle(self, key: str, payload: bytes) -> None:
+        """Take one message from the mesh: apply it, or drop and count it. Never raises."""
         try:
             msg = decode(key, payload, self.keys)
         except WireError as exc:
             self.drops.count(exc)
             return
         if isinstance(msg, PoseMsg):
-            self._on_pose(msg)
+            self._on_pose(msg, len(payload))
         elif isinstance(msg, TileMsg):
-            self._on_tile(msg)
+            self._on_tile(key, msg, len(payload))
+        else:
+            self.drops.count(
+                InvalidMessage(DropReason.UNKNOWN_KEY, "the sink takes poses and tiles", key=key)
+            )
 
-    def _on_pose(self, msg: PoseMsg) -> None:
-        self._rx_poses += 1
+    def _on_pose(self, msg: PoseMsg, size: int) -> None:
+        self.counters.poses += 1
         v = self._view(msg.robot)
         v.poses += 1
-        if v.last_pose is None or msg.t >= v.last_pose.t:
-            v.last_pose = msg
-            v.trajectory.append((msg.t, msg.x, msg.y))
+        v.pose_bytes += size
+        last = v.last_pose
+        if last is not None and msg.t < last.t:
+            return  # at-least-once delivery may reorder: keep the newest
+        v.last_pose = msg
+        traj = v.trajectory
+        if traj:
+            t0, x0, y0 = traj[-1]
+            if math.hypot(msg.x - x0, msg.y - y0) < _TRAJ_STEP_M and msg.t - t0 < _TRAJ_STEP_S:
+                return
+        traj.append((msg.t, msg.x, msg.y))
+        self._generation += 1
 
-    def _on_tile(self, msg: TileMsg) -> None:
-        self._rx_tiles += 1
-        if msg.tile_cells != self.merged.config.tile_cells:
-            self.drops.count(WireError(f"tile_cells {msg.tile_cells} differs from the sink's"))
+    def _on_tile(self, key: str, msg: TileMsg, size: int) -> None:
+        self.counters.tiles += 1
+        cfg = self.merged.config
+        if msg.tile_cells != cfg.tile_cells or not math.isclose(
+            msg.resolution_m, cfg.resolution_m, rel_tol=1e-9
+        ):
+            self.drops.count(
+                InvalidMessage(
+                    DropReason.SCHEMA,
+                    f"tile of {msg.tile_cells} cells at {msg.resolution_m} m; the sink's grid is"
+                    f" {cfg.tile_cells} cells at {cfg.resolution_m} m",
+                    key=key,
+                )
+            )
             return
+        tkey = (msg.tx, msg.ty)
         try:
-            changed = self.merged.apply(str(msg.robot), (msg.tx, msg.ty), msg.version, msg.data)
-        except (ValueError, WireError) as exc:
-            self.drops.count(WireError(f"undecodable tile: {exc}"), DropReason.TILE_DATA)
+            changed = self.merged.apply(str(msg.robot), tkey, msg.version, msg.data)
+        except ValueError as exc:  # WireError, or GeometryError from the grid
+            self.drops.count(
+                InvalidMessage(DropReason.TILE_DATA, f"undecodable tile: {exc}", key=key)
+            )
             return
         v = self._view(msg.robot)
-        if changed:
-            v.tiles += 1
-            self.tiles_applied += 1
-            if self.store is not None:
-                self.store.save(msg.robot, (msg.tx, msg.ty), msg.version, msg.data)
-        else:
-            self.tiles_duplicate += 1
+        v.tile_bytes += size
+        if not changed:
+            self.counters.tiles_duplicate += 1
+            return
+        v.tiles += 1
+        self.counters.tiles_applied += 1
+        self._generation += 1
+        if self.store is not None:
+            self._unsaved[(msg.robot, tkey)] = (msg.version, msg.data)
+
+    # -- the fused map, incrementally --------------------------------------------------------------
+    def _refresh(self) -> None:
+        for tkey in self.merged.pop_dirty():
+            tile = self.merged.fused_tile(tkey)
+            n = int(np.count_nonzero(tile))
+            self._explored_cells += n - self._fused_cells.get(tkey, 0)
+            if n:
+                self._fused[tkey] = tile  # a new array each time: snapshots stay valid
+                self._fused_cells[tkey] = n
+            else:
+                self._fused.pop(tkey, None)
+                self._fused_cells.pop(tkey, None)
+
+    def explored_area_m2(self) -> float:
+        """Area of merged cells with any net evidence (as OccupancyGrid.explored_area_m2)."""
+        self._refresh()
+        return self._explored_cells * self.merged.config.resolution_m**2
 
     def merged_grid(self) -> OccupancyGrid:
-        return self.merged.merged()
+        """The fused map as a new OccupancyGrid (the same cells as ``MergedGrid.merged()``)."""
+        self._refresh()
+        return self._grid_of(dict(self._fused))
 
+    def _grid_of(self, tiles: dict[TileKey, npt.NDArray[np.float32]]) -> OccupancyGrid:
+        grid = OccupancyGrid(self.merged.config)
+        for tkey in sorted(tiles):
+            grid.set_tile(tkey, tiles[tkey])
+        return grid
+
+    # -- status -----------------------------------------------------------------------------------
     def status(self) -> dict[str, object]:
-        grid = self.merged_grid()
+        """Robots (alive, last pose and source), map area, rates, drops, counters: JSON-able."""
         robots = {}
         for rid, v in sorted(self.robots.items()):
             p = v.last_pose
@@ -170,98 +464,224 @@ class Sink:
                 "pose": None if p is None else [p.x, p.y, p.theta],
                 "source": None if p is None else p.source,
                 "t": None if p is None else p.t,
+                "moving": None if p is None else p.moving,
                 "poses": v.poses,
                 "tiles": v.tiles,
+                "pose_bytes": v.pose_bytes,
+                "tile_bytes": v.tile_bytes,
             }
         return {
             "t": self.clock.now(),
             "robots": robots,
             "alive": sorted(r for r, v in self.robots.items() if v.alive),
-            "map_area_m2": grid.explored_area_m2(),
-            "tiles_applied": self.tiles_applied,
-            "tiles_duplicate": self.tiles_duplicate,
+            "map_area_m2": self.explored_area_m2(),
+            "map_tiles": len(self._fused),
+            "tiles_applied": self.counters.tiles_applied,
+            "tiles_duplicate": self.counters.tiles_duplicate,
+            "unsaved_tiles": len(self._unsaved),
             "rates": dict(self._rates),
             "drops": self.drops.as_dict(),
+            "counters": asdict(self.counters),
         }
 
-    def write_outputs(self, out_dir: Path | None = None) -> None:
-        out = out_dir or self.config.out_dir
-        out.mkdir(parents=True, exist_ok=True)
-        grid = self.merged_grid()
-        if not grid.tiles:
-            return
-        grid.save_map_server(out / "merged.yaml")
-        trajs = {
+    # -- outputs ----------------------------------------------------------------------------------
+    def _snapshot(self) -> _Snapshot:
+        self._refresh()
+        trajectories = {
             f"robot {rid}": np.array([(x, y) for _, x, y in v.trajectory], dtype=np.float64)
             for rid, v in sorted(self.robots.items())
             if v.trajectory
         }
-        grid.render_png(out / "merged.png", trajectories=trajs)
+        return _Snapshot(dict(self._fused), trajectories)
 
-    # -- the daemon ---------------------------------------------------------------------------
+    def _write_snapshot(self, snap: _Snapshot, out: Path) -> bool:
+        """Worker-thread side: ``merged.yaml`` + ``merged.pgm`` and ``merged.png``."""
+        if not snap.tiles:
+            return False
+        out.mkdir(parents=True, exist_ok=True)
+        grid = self._grid_of(snap.tiles)
+        grid.save_map_server(out / "merged.yaml")
+        image = grid.render(trajectories=snap.trajectories)
+        _atomic_write(out / "merged.png", png.encode_png(image), durable=False)
+        return True
+
+    def write_outputs(self, out_dir: Path | None = None) -> None:
+        """Write the merged map now (blocking); empty until a tile arrived."""
+        generation = self._generation
+        if self._write_snapshot(self._snapshot(), out_dir or self.config.out_dir):
+            self.counters.writes += 1
+            self._written_generation = generation
+
+    # -- persistence ------------------------------------------------------------------------------
+    def _take_unsaved(self) -> list[TileRecord]:
+        batch, self._unsaved = self._unsaved, {}
+        return [(r, k, v, d) for (r, k), (v, d) in batch.items()]
+
+    def _restore_unsaved(self, batch: list[TileRecord]) -> None:
+        # put back what failed unless a newer version arrived meanwhile
+        for robot, tkey, version, data in batch:
+            held = self._unsaved.get((robot, tkey))
+            if held is None or held[0] < version:
+                self._unsaved[(robot, tkey)] = (version, data)
+
+    def flush(self) -> int:
+        """Persist every unsaved tile now (blocking); returns how many were written."""
+        if self.store is None:
+            return 0
+        batch = self._take_unsaved()
+        try:
+            self.store.append(batch)
+        except OSError as exc:
+            self._restore_unsaved(batch)
+            self.counters.persist_errors += 1
+            log.warning("sink: cannot persist %d tiles: %s", len(batch), exc)
+            return 0
+        if batch:
+            self.counters.persist_batches += 1
+            self.counters.tiles_persisted += len(batch)
+        return len(batch)
+
+    async def _persister(self) -> None:
+        store = self.store
+        assert store is not None
+        while True:
+            await asyncio.sleep(self.persist_period_s)
+            batch = self._take_unsaved()
+            if not batch:
+                continue
+            try:
+                await asyncio.to_thread(store.append, batch)
+            except OSError as exc:
+                self._restore_unsaved(batch)
+                self.counters.persist_errors += 1
+                log.warning("sink: cannot persist %d tiles (will retry): %s", len(batch), exc)
+                continue
+            self.counters.persist_batches += 1
+            self.counters.tiles_persisted += len(batch)
+
+    # -- the daemon -------------------------------------------------------------------------------
     async def run(self) -> None:
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(self._receive(self.keys.all_poses(), 4096), name="sink-poses")
-            tg.create_task(self._receive(self.keys.all_tiles(), 65536), name="sink-tiles")
-            tg.create_task(self._membership(), name="sink-membership")
-            tg.create_task(self._writer(), name="sink-writer")
-            tg.create_task(self._status(), name="sink-status")
+        """Run until cancelled; on the way out, persist what is unsaved."""
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._receive(self.keys.all_poses(), 4096), name="sink-poses")
+                tg.create_task(self._receive(self.keys.all_tiles(), 65536), name="sink-tiles")
+                tg.create_task(self._membership(tg), name="sink-membership")
+                tg.create_task(self._writer(), name="sink-writer")
+                tg.create_task(self._status(), name="sink-status")
+                if self.store is not None:
+                    tg.create_task(self._persister(), name="sink-persister")
+        finally:
+            self.flush()
 
     async def _receive(self, key_expr: str, maxsize: int) -> None:
-        # Poses coalesce to the newest per robot; tiles coalesce to the newest per tile key,
-        # which is exactly what the version-idempotent merge wants.
+        # Poses coalesce to the newest per robot; tiles to the newest per tile key, which is
+        # exactly what the version-idempotent merge wants.
         sub = self.mesh.subscribe(key_expr, maxsize=maxsize, overflow=Overflow.LATEST_PER_KEY)
         async with sub:
             async for sample in sub:
                 self.handle(sample.key, sample.payload)
 
-    async def _membership(self) -> None:
-        async for key, alive in self.mesh.watch_liveliness(self.keys.all_alive()):
-            try:
-                rid = self.keys.robot_of(key)
-            except WireError as exc:
-                self.drops.count(exc)
-                continue
-            v = self._view(rid)
-            was = v.alive
-            v.alive = alive
-            if alive and not was:
-                task = asyncio.create_task(self.fetch_missing(rid), name=f"sink-fetch-{rid}")
-                self._queries.add(task)
-                task.add_done_callback(self._queries.discard)
+    async def _membership(self, tg: asyncio.TaskGroup) -> None:
+        async with self.mesh.watch_liveliness(self.keys.all_alive()) as watch:
+            async for key, alive in watch:
+                try:
+                    rid = self.keys.robot_of(key)
+                except WireError as exc:
+                    self.drops.count(exc)
+                    continue
+                v = self._view(rid)
+                was, v.alive = v.alive, alive
+                if alive and not was:
+                    v.appearances += 1
+                    if rid in self._fetching:
+                        self._refetch.add(rid)  # reappeared mid-query: ask again after it
+                    else:
+                        self._fetching.add(rid)
+                        tg.create_task(self._fetch_loop(rid), name=f"sink-fetch-{rid}")
+
+    async def _fetch_loop(self, robot: int) -> None:
+        try:
+            while True:
+                self._refetch.discard(robot)
+                try:
+                    await self.fetch_missing(robot)
+                except (MeshError, TimeoutError) as exc:
+                    self.counters.fetch_failures += 1
+                    log.warning("sink: map query to robot %d failed: %s", robot, exc)
+                if robot not in self._refetch:
+                    return
+        finally:
+            self._fetching.discard(robot)
 
     async def fetch_missing(self, robot: int) -> int:
-        """Ask ``robot`` for every tile newer than the sink holds; returns tiles applied."""
-        have = {
-            f"{k[0]}_{k[1]}": ver for k, ver in self.merged.holdings().get(str(robot), {}).items()
-        }
-        req = TileRequest(robot=robot, have=have)
-        before = self.tiles_applied
+        """Ask ``robot`` for every tile newer than the sink holds; returns the tiles applied."""
+        held = self.merged.holdings().get(str(robot), {})
+        have = {tile_id(*k): ver for k, ver in held.items()}
+        if len(have) > MAX_HAVE_ENTRIES:
+            # Leaving some out only makes the robot resend tiles we hold: duplicates, harmless.
+            have = dict(sorted(have.items(), key=lambda kv: -kv[1])[:MAX_HAVE_ENTRIES])
+        try:
+            payload = encode(TileRequest(robot=robot, have=have))
+        except WireError:
+            payload = encode(TileRequest(robot=robot))  # too big to ask selectively: ask all
+        self.counters.fetches += 1
+        before = self.counters.tiles_applied
         replies = await self.mesh.get(
-            self.keys.map_query(robot), payload=encode(req), timeout_s=10.0
+            self.keys.map_query(robot), payload=payload, timeout_s=_FETCH_TIMEOUT_S
         )
+        errors = 0
         for rep in replies:
             if rep.ok:
                 self.handle(rep.key, rep.payload)
-        got = self.tiles_applied - before
-        log.info("sink: fetched %d tiles from robot %d", got, robot)
+            else:
+                errors += 1
+                log.debug("sink: robot %d map query: %r", robot, rep.payload[:200])
+        got = self.counters.tiles_applied - before
+        self.counters.tiles_fetched += got
+        log.info(
+            "sink: robot %d sent %d tiles, %d newer than held (%d errors)",
+            robot,
+            len(replies) - errors,
+            got,
+            errors,
+        )
         return got
 
     async def _writer(self) -> None:
+        out = self.config.out_dir
         while True:
-            await self.clock.sleep(self.config.write_period_s)
-            await asyncio.to_thread(self.write_outputs)
+            await asyncio.sleep(self.config.write_period_s)
+            generation = self._generation
+            if generation == self._written_generation:
+                continue
+            snap = self._snapshot()
+            try:
+                wrote = await asyncio.to_thread(self._write_snapshot, snap, out)
+            except (OSError, ValueError) as exc:  # disk full, read-only, a degenerate map
+                self.counters.write_errors += 1
+                log.warning("sink: cannot write the merged map to %s: %s", out, exc)
+                continue
+            if wrote:
+                self.counters.writes += 1
+                self._written_generation = generation
 
     async def _status(self) -> None:
-        last = time.monotonic()
-        p0, t0 = self._rx_poses, self._rx_tiles
-        while True:
-            await self.clock.sleep(self.config.status_period_s)
-            now = time.monotonic()
-            dt = max(now - last, 1e-9) * self.clock.speedup
-            self._rates = {
-                "poses_per_s": (self._rx_poses - p0) / dt,
-                "tiles_per_s": (self._rx_tiles - t0) / dt,
-            }
-            last, p0, t0 = now, self._rx_poses, self._rx_tiles
-            self.mesh.put(self.keys.sink_status(), json.dumps(self.status()).encode())
+        t_last = self.clock.now()
+        p0, n0 = self.counters.poses, self.counters.tiles
+        pub = self.mesh.publisher(self.keys.sink_status())
+        try:
+            while True:
+                await self.clock.sleep(self.config.status_period_s)
+                now = self.clock.now()
+                dt = max(now - t_last, 1e-9)
+                c = self.counters
+                self._rates = {
+                    "poses_per_s": (c.poses - p0) / dt,
+                    "tiles_per_s": (c.tiles - n0) / dt,
+                }
+                t_last, p0, n0 = now, c.poses, c.tiles
+                with contextlib.suppress(MeshError):
+                    pub.put(json.dumps(self.status()).encode())
+        finally:
+            pub.close()

@@ -296,6 +296,9 @@ class PoseMsg(_Wire):
     source: Literal["fix", "odometry", "init"]  # trilateration fix, dead reckoning, or §III-A init
     n_anchors: Annotated[int, Field(ge=0, le=MAX_ANCHORS)]
     moving: bool = False  # in its TDMA window: not usable as an anchor (paper §III-B)
+    # The team frame from pairwise ranges (paper §III-A) is fixed only up to a reflection; a robot
+    # that has resolved it by motion publishes in the reflected (x -> -x) frame and sets this.
+    mirrored: bool = False
 
     @field_validator("cov")
     @classmethod

@@ -204,3 +204,25 @@ def test_batch_rejects_mismatched_input() -> None:
         drive_commands(np.ones((2, 360)), ANGLES, [0.0], P)
     with pytest.raises(ValueError, match="robots, beams"):
         drive_commands(np.ones(360), ANGLES, [0.0], P)
+
+
+@given(seeds, errors)
+def test_detour_is_the_clear_candidate_nearest_the_target(seed: int, err: float) -> None:
+    # Brute force over every candidate direction against the chunked search.
+    from teamd.drive import _best_free_direction
+
+    r = random_scan(seed)
+    ok = (r >= P.min_valid_range_m) & (r <= 1.0)
+    pts = np.column_stack((r[ok] * np.cos(ANGLES[ok]), r[ok] * np.sin(ANGLES[ok])))
+    target = wrap_angle(err)
+    offsets = np.arange(P.n_candidates) * 2 * math.pi / P.n_candidates
+    offsets = np.where(offsets >= math.pi, offsets - 2 * math.pi, offsets)
+    cands = (target + offsets + math.pi) % (2 * math.pi) - math.pi
+    half = P.robot_radius_m + P.side_margin_m
+    clear = corridor_clearance(pts, cands, half) - P.robot_radius_m >= P.safety_distance_m
+    got = _best_free_direction(pts, target, half, P)
+    if not clear.any():
+        assert got is None
+    else:
+        cost = np.where(clear, np.abs(offsets) + 1e-9 * (offsets < 0), np.inf)
+        assert got == pytest.approx(cands[int(np.argmin(cost))], abs=1e-12)

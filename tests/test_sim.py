@@ -492,3 +492,16 @@ def test_sensor_log_round_trip_and_errors(tmp_path: pytest.TempPathFactory) -> N
         read_sensor_log(out)
     with pytest.raises(ConfigError, match=r"meta\.json"):
         read_sensor_log(tmp_path / "missing")  # type: ignore[operator]
+
+
+@pytest.mark.parametrize("name", ["corridor", "ymaze", "lavatube"])
+def test_every_builtin_world_scans_from_its_start_poses(name: str) -> None:
+    # Start poses sit on cell boundaries and face along the axes: the raycaster's edge cases.
+    sim = Simulation(load_world(name), record=False)
+    for _ in range(10):
+        sim.step()
+    for rid in sim.robot_ids:
+        scan = sim.latest_scan(rid)
+        assert scan is not None
+        assert np.isfinite(scan.ranges_m).sum() > 20  # the start areas have walls in reach
+        assert not np.isnan(scan.ranges_m).any()

@@ -1,9 +1,9 @@
 """Serial ports named by one string, opened as asyncio streams.
 
 A port string is one of:
-- a device path: ``/dev/ttyUSB0``, ``/dev/pozyx`` (a udev name), or a pseudo-terminal ``/dev/pts/7``;
+- a device path: ``/dev/ttyUSB0``, ``/dev/pozyx`` (a udev name), or a pty ``/dev/pts/7``;
 - ``pty:/dev/pts/7``: the same, spelled explicitly (the emulators print this form);
-- any pyserial URL: ``loop://``, ``socket://127.0.0.1:5000``, ``rfc2217://host:port``, ``spy://...``.
+- any pyserial URL: ``loop://``, ``socket://127.0.0.1:5000``, ``rfc2217://host:port``.
 
 Fakes come in through the same door as real ports (bumble's transport naming).
 """

@@ -116,8 +116,14 @@ def disc_hits(
             continue
         width = int(count[sel].max())
         beam = first[sel, None] + np.arange(width)[None, :]  # unwrapped beam numbers
-        world_angle = o[sel, 2:3] + beam * step
-        p = rel[sel, 0:1] * np.cos(world_angle) + rel[sel, 1:2] * np.sin(world_angle)
+        # p = d·cos(bearing − beam angle); with δ0 = bearing − first·step that is
+        # d·(cos δ0 cos jΔ + sin δ0 sin jΔ), so no trigonometry on the (pairs, width) grid.
+        delta0 = bearing[sel] - first[sel] * step
+        d = np.sqrt(d2[sel])
+        j_step = np.arange(width) * step
+        p = (d * np.cos(delta0))[:, None] * np.cos(j_step)[None, :] + (d * np.sin(delta0))[
+            :, None
+        ] * np.sin(j_step)[None, :]
         disc = radius_m * radius_m - (d2[sel, None] - p * p)
         ok = (np.arange(width)[None, :] < count[sel, None]) & (disc >= 0.0)
         t = p - np.sqrt(np.where(ok, disc, 0.0))

@@ -282,19 +282,24 @@ class FleetState:
                     new = self._walls.free_space_clearance(float(cand[i, 0]), float(cand[i, 1]))
                     hit[i] = new <= old
         if p.robots_collide and self.n > 1:
-            m = movers.size
-            rows = np.arange(m)
             everyone = self.pose[:, :2]
-            lim2 = 4.0 * r * r  # squared distances throughout: (2r)²
-            d_new = _pairwise_sq(cand, everyone)  # (m, n)
-            d_old = _pairwise_sq(cur, everyone)
-            d_new[rows, movers] = np.inf
-            d_old[rows, movers] = np.inf
-            closer = (d_new < lim2) & (d_new < d_old)
-            d_both = _pairwise_sq(cand, cand)  # (m, m)
-            d_both[rows, rows] = np.inf
-            clash = (d_both < lim2) & (d_both < d_old[:, movers])
-            hit |= closer.any(axis=1) | clash.any(axis=1)
+            d_old = _pairwise_sq(cur, everyone)  # (m, n), squared throughout
+            d_old[np.arange(movers.size), movers] = np.inf
+            # Only movers with a robot within two radii plus both robots' step can touch one.
+            step_m = float(np.sqrt(((cand - cur) ** 2).sum(axis=1)).max(initial=0.0))
+            close = np.flatnonzero((d_old < (2.0 * r + 2.0 * step_m + 1e-9) ** 2).any(axis=1))
+            if close.size:
+                rows = np.arange(close.size)
+                lim2 = 4.0 * r * r
+                d_new = _pairwise_sq(cand[close], everyone)
+                d_new[rows, movers[close]] = np.inf
+                near_old = d_old[close]
+                closer = (d_new < lim2) & (d_new < near_old)
+                # Two movers heading into the same spot both stop.
+                d_both = _pairwise_sq(cand[close], cand)
+                d_both[rows, close] = np.inf
+                clash = (d_both < lim2) & (d_both < near_old[:, movers])
+                hit[close] |= closer.any(axis=1) | clash.any(axis=1)
         return hit
 
     def step(self, dt_s: float) -> None:

@@ -13,10 +13,12 @@ each seeded by ``SeedSequence(seed, spawn_key=(robot_id, sensor))`` -- the key t
 robot's readings depend neither on the order in which agents call devices nor on the team size.
 
 LiDAR scans are made only at ``lidar_rate_hz`` per robot, all robots due at a step in one batched
-raycast. A robot that has not moved since its last scan reuses its wall ranges (standing robots,
-most of a TDMA mission); other robots' bodies are intersected afresh every scan.
+raycast (``lidar_stagger=True`` spreads the robots' revolutions over the period instead). A
+scan's noiseless ranges are reused when neither the scanner nor any robot within LiDAR reach
+has moved since its last scan, and walls are recast only when the scanner itself moved
+(standing robots: most of a TDMA mission); only the noise is new.
 
-:func:`run_standalone` is the simulator alone: robots driven by :func:`teamd.drive.drive_command`
+:func:`run_standalone` is the simulator alone: robots driven by :func:`teamd.drive.drive_commands`
 under the TDMA schedule, no agents, no localisation (benchmarks and tests).
 """
 
@@ -109,6 +111,7 @@ class Simulation:
             raise ConfigError(f"Simulation: duplicate robot ids in {self.robot_ids}")
         self.t_s = 0.0
         self.steps = 0
+        self.busy_s = 0.0  # wall seconds spent in step(): the simulator's own cost
         # Time is base + k·dt rather than a running sum, so 50 steps of 0.02 s end at exactly
         # 1.0 s and the clock's wake-ups line up with the steps.
         self._t_base_s = 0.0
@@ -289,6 +292,7 @@ class Simulation:
         dt = self.params.physics_dt_s if dt_s is None else dt_s
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"step: dt_s must be finite and > 0, got {dt_s}")
+        wall0 = time.perf_counter()
         self.fleet.step(dt)
         self.steps += 1
         if dt != self._dt_base_s:
@@ -306,6 +310,7 @@ class Simulation:
             _, _, fut = heapq.heappop(self._waiters)
             if not fut.done():
                 fut.set_result(None)
+        self.busy_s += time.perf_counter() - wall0
 
     def _log_odometry(self) -> None:
         f = self.fleet
@@ -386,7 +391,7 @@ class Simulation:
             own = moved[rows, idx] & stale
             if own.any():
                 who = idx[own]
-                angles = _safe_angles(poses[own, 2:3] + self.beam_angles_rad[None, :])
+                angles = poses[own, 2:3] + self.beam_angles_rad[None, :]
                 walls = self.world.raycast_many(poses[own, 0], poses[own, 1], angles, p.lidar_max_m)
                 self._wall_cache[who] = walls
                 self.rays_cast += walls.size
@@ -447,19 +452,6 @@ class Simulation:
     def log(self) -> SensorLog:
         """The recorded streams so far (a snapshot; cheap to take again when nothing changed)."""
         return self.recorder.snapshot(self.t_s)
-
-
-def _safe_angles(angles_rad: FloatArray) -> FloatArray:
-    """Beam angles with directions within 1e-12 of an axis nudged by 1e-9 rad.
-
-    World.raycast_many (as of this writing) never returns for a beam whose cosine is a tiny
-    negative number, e.g. exactly 1.5·pi from a start on a cell boundary; 1e-9 rad moves a
-    3.5 m hit by 4 nm.
-    """
-    near_axis = (np.abs(np.cos(angles_rad)) < 1e-12) | (np.abs(np.sin(angles_rad)) < 1e-12)
-    if near_axis.any():
-        return np.where(near_axis, angles_rad + 1e-9, angles_rad)
-    return angles_rad
 
 
 def _odom_in_world(start: RobotStart, odom: FloatArray) -> tuple[float, float, float]:

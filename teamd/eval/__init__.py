@@ -1,0 +1,2 @@
+"""Evaluation against the paper: the experiment matrix, MRPT's RBPF SLAM baseline, metrics,
+figures and ``docs/RESULTS.md`` (``teamd eval``)."""

@@ -1,0 +1,412 @@
+"""Evaluation metrics: localization error, the Cramér–Rao bound along a run, map error over
+time, and placing another mapper's image in the team frame.
+
+Pure numerics: numpy and teamd's own grid and localization maths; no I/O beyond arrays, no
+simulator, no MRPT. Frames: poses are ``(x_m, y_m, theta_rad)`` in the team frame unless a name
+says ``local`` (the frame of a robot's start pose, which is where a SLAM front end or wheel
+odometry starts at (0, 0, 0)).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from teamd.errors import GeometryError
+from teamd.grid import (
+    GridConfig,
+    MapError,
+    OccupancyGrid,
+    TruthGrid,
+    compare_maps,
+    merge,
+    probability_to_log_odds,
+)
+from teamd.localize import crlb
+
+__all__ = [
+    "ErrorStats",
+    "MapSample",
+    "ScanReplay",
+    "binned",
+    "compose_se2",
+    "crlb_rmse_m",
+    "crlb_series",
+    "error_stats",
+    "grid_from_probability_image",
+    "interp_poses",
+    "position_errors",
+    "rmse",
+    "wrap_angle",
+]
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+def wrap_angle(a: npt.ArrayLike) -> FloatArray:
+    """Angles wrapped to (-π, π]."""
+    x = np.asarray(a, dtype=np.float64)
+    return np.asarray(np.arctan2(np.sin(x), np.cos(x)))
+
+
+def _poses(poses: npt.ArrayLike, name: str) -> FloatArray:
+    p = np.asarray(poses, dtype=np.float64)
+    if p.ndim == 1:
+        p = p.reshape(1, -1)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise GeometryError(f"{name} must be (n, 3) poses (x_m, y_m, theta_rad), got {p.shape}")
+    return p
+
+
+def compose_se2(base: Sequence[float] | npt.ArrayLike, local: npt.ArrayLike) -> FloatArray:
+    """``base ⊕ local``: poses (n, 3) given in the frame of ``base`` (3,), in base's frame.
+
+    With ``base`` a robot's true start pose this takes a path from the start-pose frame (SLAM's
+    ``log_estimated_path.txt``, wheel odometry) into the team frame.
+    """
+    b = np.asarray(base, dtype=np.float64).reshape(-1)
+    if b.shape != (3,) or not np.isfinite(b).all():
+        raise GeometryError(f"base pose must be 3 finite numbers, got {b}")
+    p = _poses(local, "local poses")
+    c, s = math.cos(b[2]), math.sin(b[2])
+    out = np.empty_like(p)
+    out[:, 0] = b[0] + c * p[:, 0] - s * p[:, 1]
+    out[:, 1] = b[1] + s * p[:, 0] + c * p[:, 1]
+    out[:, 2] = wrap_angle(b[2] + p[:, 2])
+    return out
+
+
+def interp_poses(t_query_s: npt.ArrayLike, t_s: npt.ArrayLike, poses: npt.ArrayLike) -> FloatArray:
+    """Poses (m, 3) at ``t_query_s`` (m,), linear in x, y and the unwrapped heading between the
+    samples ``poses`` (n, 3) at increasing ``t_s`` (n,); held constant beyond either end."""
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    p = _poses(poses, "poses")
+    q = np.asarray(t_query_s, dtype=np.float64).reshape(-1)
+    if t.shape[0] != p.shape[0] or t.shape[0] == 0:
+        raise GeometryError(f"need one time per pose and at least one: {t.shape} vs {p.shape}")
+    if np.any(np.diff(t) < 0):
+        raise GeometryError("pose times must be non-decreasing")
+    out = np.empty((q.shape[0], 3))
+    out[:, 0] = np.interp(q, t, p[:, 0])
+    out[:, 1] = np.interp(q, t, p[:, 1])
+    out[:, 2] = wrap_angle(np.interp(q, t, np.unwrap(p[:, 2])))
+    return out
+
+
+def position_errors(true_xy: npt.ArrayLike, est_xy: npt.ArrayLike) -> FloatArray:
+    """Euclidean position error (n,) m between ``true_xy`` and ``est_xy``, both (n, 2) m."""
+    a = np.asarray(true_xy, dtype=np.float64)
+    b = np.asarray(est_xy, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] < 2:
+        raise GeometryError(f"true and estimated positions must both be (n, 2): {a.shape}, {b.shape}")
+    return np.asarray(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]))
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorStats:
+    """Summary of a set of position errors (m); ``dropped`` counts non-finite inputs."""
+
+    n: int
+    max_m: float
+    mean_m: float
+    p95_m: float
+    rmse_m: float
+    dropped: int = 0
+
+    def as_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+def error_stats(errors_m: npt.ArrayLike) -> ErrorStats:
+    """Max, mean, 95th percentile (linear interpolation) and RMSE of ``errors_m``.
+
+    Non-finite entries are dropped and counted. Raises GeometryError if nothing is left: an
+    empty run has no error, and pretending it is 0 would flatter it.
+    """
+    e = np.asarray(errors_m, dtype=np.float64).reshape(-1)
+    ok = np.isfinite(e)
+    e = e[ok]
+    if e.size == 0:
+        raise GeometryError("no finite errors to summarise")
+    return ErrorStats(
+        n=int(e.size),
+        max_m=float(e.max()),
+        mean_m=float(e.mean()),
+        p95_m=float(np.percentile(e, 95)),
+        rmse_m=rmse(e),
+        dropped=int((~ok).sum()),
+    )
+
+
+def rmse(errors_m: npt.ArrayLike) -> float:
+    """Root mean square of ``errors_m`` (finite entries; GeometryError if there are none)."""
+    e = np.asarray(errors_m, dtype=np.float64).reshape(-1)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        raise GeometryError("no finite errors for an RMSE")
+    return float(np.sqrt(np.mean(e * e)))
+
+
+def binned(
+    t_s: npt.ArrayLike, values: npt.ArrayLike, bin_s: float, how: str = "mean"
+) -> tuple[FloatArray, FloatArray]:
+    """Values reduced per time bin of ``bin_s``: ``(bin start times (b,), reduced (b,))``.
+
+    ``how`` is ``mean``, ``max`` or ``rms``. Empty bins and non-finite values are left out, so
+    the curves never carry NaN.
+    """
+    if not (math.isfinite(bin_s) and bin_s > 0):
+        raise GeometryError(f"bin_s must be > 0, got {bin_s}")
+    reducers = {"mean": np.mean, "max": np.max, "rms": lambda v: np.sqrt(np.mean(v * v))}
+    if how not in reducers:
+        raise GeometryError(f"unknown reduction {how!r}; expected one of {sorted(reducers)}")
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if t.shape != v.shape:
+        raise GeometryError(f"times and values differ in length: {t.shape} vs {v.shape}")
+    ok = np.isfinite(t) & np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if t.size == 0:
+        return np.zeros(0), np.zeros(0)
+    idx = np.floor(t / bin_s).astype(np.int64)
+    keys = np.unique(idx)
+    red = reducers[how]
+    out = np.array([float(red(v[idx == k])) for k in keys])
+    return keys.astype(np.float64) * bin_s, out
+
+
+# --- Cramér–Rao bound ------------------------------------------------------------------------
+
+
+def crlb_rmse_m(anchors_xy: npt.ArrayLike, position_xy: npt.ArrayLike, sigma_m: float) -> float:
+    """Lower bound on the position RMSE, √tr((HᵀR⁻¹H)⁻¹) m (baselines.md §6.2), for ranges of
+    standard deviation ``sigma_m`` from ``anchors_xy`` (k, 2) to ``position_xy`` (2,).
+
+    ``inf`` when the geometry gives no 2-D fix (fewer than 2 anchors, collinear, or the
+    position on an anchor): the bound is then unbounded, not unknown.
+    """
+    A = np.asarray(anchors_xy, dtype=np.float64).reshape(-1, 2)
+    if A.shape[0] < 2:
+        return math.inf
+    try:
+        return math.sqrt(float(np.trace(crlb(A, position_xy, sigma_m))))
+    except GeometryError:
+        return math.inf
+
+
+def crlb_series(
+    position_xy: npt.ArrayLike,
+    others_xy: npt.ArrayLike,
+    visible: npt.ArrayLike,
+    sigma_m: float,
+    min_anchors: int = 3,
+) -> tuple[FloatArray, BoolArray]:
+    """The bound along a run: ``(bound_m (n,), valid (n,))``.
+
+    ``position_xy`` (n, 2) is the robot's true position at n instants, ``others_xy`` (n, k, 2)
+    the other robots' true positions (the anchors), ``visible`` (n, k) which of them it could
+    range to (line of sight). ``valid`` marks instants with at least ``min_anchors`` visible
+    anchors and a finite bound; elsewhere the bound is ``inf``.
+    """
+    P = np.asarray(position_xy, dtype=np.float64)
+    O = np.asarray(others_xy, dtype=np.float64)
+    V = np.asarray(visible, dtype=np.bool_)
+    if P.ndim != 2 or P.shape[1] != 2 or O.shape[:1] != P.shape[:1] or O.ndim != 3:
+        raise GeometryError(f"positions (n, 2) and anchors (n, k, 2) disagree: {P.shape}, {O.shape}")
+    if V.shape != O.shape[:2]:
+        raise GeometryError(f"visible must be (n, k) = {O.shape[:2]}, got {V.shape}")
+    if not (math.isfinite(sigma_m) and sigma_m > 0):
+        raise GeometryError(f"sigma_m must be > 0, got {sigma_m}")
+    n = P.shape[0]
+    bound = np.full(n, math.inf)
+    for i in range(n):
+        sel = V[i]
+        if int(sel.sum()) >= min_anchors:
+            bound[i] = crlb_rmse_m(O[i, sel], P[i], sigma_m)
+    return bound, np.isfinite(bound)
+
+
+# --- maps ------------------------------------------------------------------------------------
+
+
+def grid_from_probability_image(
+    gray: npt.ArrayLike,
+    limits_m: tuple[float, float, float, float],
+    start_pose: Sequence[float],
+    config: GridConfig | None = None,
+    *,
+    free_is_white: bool = True,
+) -> OccupancyGrid:
+    """Another mapper's occupancy image, placed in the team frame by the robot's start pose.
+
+    ``gray`` (H, W) uint8 has row 0 at the top (max y), as MRPT's and ROS's PNGs do, and spans
+    ``limits_m = (x_min, x_max, y_min, y_max)`` in the start-pose frame. A pixel of value v is
+    the occupancy probability ``p = 1 - v/255`` (``free_is_white``; MRPT's rendering), turned
+    into log-odds on the grid's lattice and clamped; p = 0.5 (never observed) becomes exactly 0.
+    Each team-frame cell takes the pixel under its centre mapped back through ``start_pose``
+    (nearest neighbour), so a rotated start pose resamples without smearing.
+    """
+    img = np.asarray(gray)
+    if img.ndim == 3:
+        img = img[..., 0]
+    if img.ndim != 2 or img.size == 0:
+        raise GeometryError(f"map image must be (H, W), got {img.shape}")
+    x0, x1, y0, y1 = (float(v) for v in limits_m)
+    if not (all(math.isfinite(v) for v in limits_m) and x1 > x0 and y1 > y0):
+        raise GeometryError(f"map limits must be finite with x_max > x_min, y_max > y_min: {limits_m}")
+    cfg = config or GridConfig()
+    h, w = img.shape
+    px_x, px_y = (x1 - x0) / w, (y1 - y0) / h
+    p = img.astype(np.float64) / 255.0
+    p = 1.0 - p if free_is_white else p
+    step = cfg.log_odds_step
+    lo = np.clip(np.rint(probability_to_log_odds(p) / step) * step, cfg.l_min, cfg.l_max)
+    lo = lo.astype(np.float32)
+
+    b = np.asarray(start_pose, dtype=np.float64).reshape(-1)
+    corners = compose_se2(b, np.array([[x0, y0, 0], [x1, y0, 0], [x0, y1, 0], [x1, y1, 0]]))
+    res = cfg.resolution_m
+    ci0 = math.floor(float(corners[:, 0].min()) / res)
+    ci1 = math.ceil(float(corners[:, 0].max()) / res)
+    cj0 = math.floor(float(corners[:, 1].min()) / res)
+    cj1 = math.ceil(float(corners[:, 1].max()) / res)
+    cx = (np.arange(ci0, ci1) + 0.5) * res
+    cy = (np.arange(cj0, cj1) + 0.5) * res
+    gx, gy = np.meshgrid(cx, cy)
+    # Team-frame cell centre back into the start-pose frame: R(-θ)·(q - t).
+    c, s = math.cos(b[2]), math.sin(b[2])
+    dx, dy = gx - b[0], gy - b[1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    col = np.floor((lx - x0) / px_x).astype(np.int64)
+    row = np.floor((y1 - ly) / px_y).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    dense = np.zeros(gx.shape, dtype=np.float32)
+    dense[inside] = lo[row[inside], col[inside]]
+    return OccupancyGrid.from_dense(dense, (ci0 * res, cj0 * res), cfg)
+
+
+@dataclass(frozen=True, slots=True)
+class MapSample:
+    """One point of a map-error curve."""
+
+    t_s: float
+    absolute_pixel_error: int
+    normalised: float
+    explored_area_m2: float
+    coverage: float
+    known_error: float
+
+
+class ScanReplay:
+    """Rebuild a team's merged map over time from (time, robot, pose, scan) and compare it with
+    the truth at checkpoints: the map-error-over-time curve, by one rule for every method.
+
+    Each robot gets its own :class:`OccupancyGrid`; the merged map is the sum of their log-odds
+    (:func:`teamd.grid.merge`, the sink's rule). A robot's scan is integrated only once the
+    robot has moved ``min_move_m`` or turned ``min_turn_rad`` since its last integrated scan
+    (the agent's static-scan rule, here also thinning moving scans so that replays stay cheap;
+    the same for every method, so curves stay comparable).
+    """
+
+    def __init__(
+        self,
+        truth: TruthGrid,
+        angles_rad: npt.ArrayLike,
+        max_range_m: float,
+        min_range_m: float = 0.0,
+        *,
+        config: GridConfig | None = None,
+        min_move_m: float = 0.1,
+        min_turn_rad: float = 0.1,
+    ) -> None:
+        self.truth = truth
+        self.angles_rad = np.asarray(angles_rad, dtype=np.float64)
+        self.max_range_m = max_range_m
+        self.min_range_m = min_range_m
+        self.config = config or GridConfig(resolution_m=truth.resolution_m)
+        self.min_move_m = min_move_m
+        self.min_turn_rad = min_turn_rad
+        self.grids: dict[int, OccupancyGrid] = {}
+        self._last: dict[int, tuple[float, float, float]] = {}
+        self.integrated = 0
+        self.skipped = 0
+        self.rejected = 0
+        self.integrate_s: list[float] = []
+
+    def add(self, robot: int, pose: Sequence[float], ranges_m: npt.ArrayLike) -> bool:
+        """Integrate one scan if the robot moved enough; True if it was integrated. A pose with
+        a non-finite value is rejected and counted."""
+        x, y, th = (float(v) for v in pose)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            self.rejected += 1
+            return False
+        last = self._last.get(robot)
+        if last is not None:
+            turn = abs(math.atan2(math.sin(th - last[2]), math.cos(th - last[2])))
+            if math.hypot(x - last[0], y - last[1]) < self.min_move_m and turn < self.min_turn_rad:
+                self.skipped += 1
+                return False
+        grid = self.grids.get(robot)
+        if grid is None:
+            grid = self.grids[robot] = OccupancyGrid(self.config)
+        t0 = time.perf_counter()
+        grid.integrate_scan(
+            (x, y, th), ranges_m, self.angles_rad, self.max_range_m, self.min_range_m
+        )
+        self.integrate_s.append(time.perf_counter() - t0)
+        self._last[robot] = (x, y, th)
+        self.integrated += 1
+        return True
+
+    def merged(self) -> OccupancyGrid:
+        return merge(self.grids.values(), config=self.config)
+
+    def sample(self, t_s: float) -> MapSample:
+        grid = self.merged()
+        err = compare_maps(grid, self.truth)
+        return map_sample(t_s, grid, err)
+
+    def run(
+        self,
+        t_s: npt.ArrayLike,
+        robots: npt.ArrayLike,
+        poses: npt.ArrayLike,
+        ranges_m: npt.ArrayLike,
+        checkpoints_s: npt.ArrayLike,
+    ) -> list[MapSample]:
+        """Replay scans (s,) at ``t_s`` by ``robots`` at ``poses`` (s, 3) with ``ranges_m``
+        (s, n) in time order; returns one :class:`MapSample` per checkpoint."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        who = np.asarray(robots).reshape(-1)
+        P = _poses(poses, "scan poses")
+        R = np.asarray(ranges_m)
+        if not (t.shape[0] == who.shape[0] == P.shape[0] == R.shape[0]):
+            raise GeometryError("replay: times, robots, poses and scans differ in length")
+        order = np.argsort(t, kind="stable")
+        cps = np.sort(np.asarray(checkpoints_s, dtype=np.float64).reshape(-1))
+        out: list[MapSample] = []
+        k = 0
+        for cp in cps:
+            while k < order.shape[0] and t[order[k]] <= cp:
+                j = int(order[k])
+                self.add(int(who[j]), P[j], R[j])
+                k += 1
+            out.append(self.sample(float(cp)))
+        return out
+
+
+def map_sample(t_s: float, grid: OccupancyGrid, err: MapError) -> MapSample:
+    return MapSample(
+        t_s=t_s,
+        absolute_pixel_error=err.absolute_pixel_error,
+        normalised=err.normalised,
+        explored_area_m2=grid.explored_area_m2(),
+        coverage=err.coverage,
+        known_error=err.known_error,
+    )
