@@ -148,6 +148,8 @@ class _Recorder:
     def sample(self) -> None:
         t = self.clock.now()
         for a in self.agents:
+            if not a.frame_known:
+                continue  # no estimate yet: the team frame is still being built
             tx, ty, tth = self.sim.true_pose(a.id)
             p = a.pose
             self.rows.append((t, a.id, tx, ty, tth, p.x_m, p.y_m, p.theta_rad, p.source))

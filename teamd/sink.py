@@ -128,12 +128,13 @@ class TileStore:
         seg-<n>.tiles         one batch each, n = 000000000001, 000000000002, ...
 
     Every file is one msgpack map ``{"format": "teamd-sink-state", "v": 1, "tiles": [[robot,
-    tx, ty, version, data], ...]}``. A file is written whole under a temporary name, fsynced,
-    renamed into place and the directory fsynced, so it exists complete or not at all: one
-    fsync per batch, not per tile. Because the sink keeps the highest version of each (robot,
-    tile), records are idempotent and commutative, so :meth:`load` needs no ordering between
-    files. Once the segments outweigh the snapshot (and 1 MiB), :meth:`append` folds them into
-    a new snapshot; each byte is thus rewritten a bounded number of times on average.
+    tx, ty, version, data], ...]}`` (the snapshot adds ``"seq"``, the last segment it folded).
+    A file is written whole under a temporary name, fsynced, renamed into place and the
+    directory fsynced, so it exists complete or not at all: one fsync per batch, not per tile.
+    Because the sink keeps the highest version of each (robot, tile), records are idempotent
+    and commutative, so :meth:`load` needs no ordering between files. Once the segments
+    outweigh the snapshot (and 1 MiB), :meth:`append` folds them into a new snapshot; each
+    byte is thus rewritten a bounded number of times on average.
 
     Writers are serialised by a lock (the persister's worker thread and a final flush may
     overlap on exit). Reading a live sink's directory (``teamd export``) is safe, since files
@@ -146,7 +147,7 @@ class TileStore:
         self.unreadable = 0
         self._lock = threading.Lock()
         seqs = [self._seq_of(p) for p in self._segments()]
-        self._next_seq = max(seqs, default=0) + 1
+        self._next_seq = max([*seqs, self._snapshot_seq()], default=0) + 1
 
     @staticmethod
     def _seq_of(path: Path) -> int:
@@ -163,6 +164,15 @@ class TileStore:
     @property
     def segment_count(self) -> int:
         return len(self._segments())
+
+    def _snapshot_seq(self) -> int:
+        """The last segment folded into the snapshot, so numbering never goes back."""
+        try:
+            doc = msgpack.unpackb((self.root / _SNAPSHOT).read_bytes(), raw=False)
+            seq = doc.get("seq", 0) if isinstance(doc, dict) else 0
+        except Exception:  # unreadable: load() reports it; numbering restarts from segments
+            return 0
+        return seq if type(seq) is int else 0
 
     def _read(self, path: Path) -> list[TileRecord]:
         try:
@@ -193,12 +203,14 @@ class TileStore:
             return []
         return out
 
-    def _write(self, path: Path, records: Iterable[TileRecord]) -> int:
-        doc = {
+    def _write(self, path: Path, records: Iterable[TileRecord], seq: int | None = None) -> int:
+        doc: dict[str, object] = {
             "format": STATE_FORMAT,
             "v": STATE_VERSION,
             "tiles": [[r, k[0], k[1], v, d] for r, k, v, d in records],
         }
+        if seq is not None:
+            doc["seq"] = seq
         data: bytes = msgpack.packb(doc, use_bin_type=True)
         _atomic_write(path, data, durable=True)
         return len(data)
@@ -235,7 +247,7 @@ class TileStore:
     def _compact_locked(self) -> int:
         segments = self._segments()
         records = self.load()
-        self._write(self.root / _SNAPSHOT, records)
+        self._write(self.root / _SNAPSHOT, records, seq=self._next_seq - 1)
         # The new snapshot holds everything the old files did, so they can go; a crash in
         # between leaves duplicates, which load() folds away.
         for p in segments:

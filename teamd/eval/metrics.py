@@ -104,7 +104,9 @@ def position_errors(true_xy: npt.ArrayLike, est_xy: npt.ArrayLike) -> FloatArray
     a = np.asarray(true_xy, dtype=np.float64)
     b = np.asarray(est_xy, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] < 2:
-        raise GeometryError(f"true and estimated positions must both be (n, 2): {a.shape}, {b.shape}")
+        raise GeometryError(
+            f"true and estimated positions must both be (n, 2): {a.shape}, {b.shape}"
+        )
     return np.asarray(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]))
 
 
@@ -163,9 +165,8 @@ def binned(
     """
     if not (math.isfinite(bin_s) and bin_s > 0):
         raise GeometryError(f"bin_s must be > 0, got {bin_s}")
-    reducers = {"mean": np.mean, "max": np.max, "rms": lambda v: np.sqrt(np.mean(v * v))}
-    if how not in reducers:
-        raise GeometryError(f"unknown reduction {how!r}; expected one of {sorted(reducers)}")
+    if how not in ("mean", "max", "rms"):
+        raise GeometryError(f"unknown reduction {how!r}; expected mean, max or rms")
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     if t.shape != v.shape:
@@ -176,9 +177,16 @@ def binned(
         return np.zeros(0), np.zeros(0)
     idx = np.floor(t / bin_s).astype(np.int64)
     keys = np.unique(idx)
-    red = reducers[how]
-    out = np.array([float(red(v[idx == k])) for k in keys])
+    out = np.array([_reduce(v[idx == k], how) for k in keys])
     return keys.astype(np.float64) * bin_s, out
+
+
+def _reduce(v: FloatArray, how: str) -> float:
+    if how == "max":
+        return float(v.max())
+    if how == "rms":
+        return float(np.sqrt(np.mean(v * v)))
+    return float(v.mean())
 
 
 # --- Cramér–Rao bound ------------------------------------------------------------------------
@@ -215,12 +223,14 @@ def crlb_series(
     anchors and a finite bound; elsewhere the bound is ``inf``.
     """
     P = np.asarray(position_xy, dtype=np.float64)
-    O = np.asarray(others_xy, dtype=np.float64)
+    anchors = np.asarray(others_xy, dtype=np.float64)
     V = np.asarray(visible, dtype=np.bool_)
-    if P.ndim != 2 or P.shape[1] != 2 or O.shape[:1] != P.shape[:1] or O.ndim != 3:
-        raise GeometryError(f"positions (n, 2) and anchors (n, k, 2) disagree: {P.shape}, {O.shape}")
-    if V.shape != O.shape[:2]:
-        raise GeometryError(f"visible must be (n, k) = {O.shape[:2]}, got {V.shape}")
+    if P.ndim != 2 or P.shape[1] != 2 or anchors.shape[:1] != P.shape[:1] or anchors.ndim != 3:
+        raise GeometryError(
+            f"positions (n, 2) and anchors (n, k, 2) disagree: {P.shape}, {anchors.shape}"
+        )
+    if V.shape != anchors.shape[:2]:
+        raise GeometryError(f"visible must be (n, k) = {anchors.shape[:2]}, got {V.shape}")
     if not (math.isfinite(sigma_m) and sigma_m > 0):
         raise GeometryError(f"sigma_m must be > 0, got {sigma_m}")
     n = P.shape[0]
@@ -228,7 +238,7 @@ def crlb_series(
     for i in range(n):
         sel = V[i]
         if int(sel.sum()) >= min_anchors:
-            bound[i] = crlb_rmse_m(O[i, sel], P[i], sigma_m)
+            bound[i] = crlb_rmse_m(anchors[i, sel], P[i], sigma_m)
     return bound, np.isfinite(bound)
 
 
@@ -238,7 +248,7 @@ def crlb_series(
 def grid_from_probability_image(
     gray: npt.ArrayLike,
     limits_m: tuple[float, float, float, float],
-    start_pose: Sequence[float],
+    start_pose: npt.ArrayLike,
     config: GridConfig | None = None,
     *,
     free_is_white: bool = True,
@@ -259,7 +269,9 @@ def grid_from_probability_image(
         raise GeometryError(f"map image must be (H, W), got {img.shape}")
     x0, x1, y0, y1 = (float(v) for v in limits_m)
     if not (all(math.isfinite(v) for v in limits_m) and x1 > x0 and y1 > y0):
-        raise GeometryError(f"map limits must be finite with x_max > x_min, y_max > y_min: {limits_m}")
+        raise GeometryError(
+            f"map limits must be finite with x_max > x_min, y_max > y_min: {limits_m}"
+        )
     cfg = config or GridConfig()
     h, w = img.shape
     px_x, px_y = (x1 - x0) / w, (y1 - y0) / h

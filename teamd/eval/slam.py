@@ -293,7 +293,7 @@ def _numeric_rows(path: Path, min_cols: int) -> FloatArray:
     rows: list[list[float]] = []
     for lineno, line in enumerate(lines, 1):
         text = line.strip()
-        if not text or text.startswith("%") or text.startswith("#"):
+        if not text or text.startswith(("%", "#")):
             continue
         try:
             values = [float(v) for v in text.split()]

@@ -1,0 +1,1042 @@
+"""The evaluation harness (``teamd eval``): the paper's experiment matrix against MRPT's RBPF.
+
+:func:`run` runs, with fixed seeds, every combination of world × estimator × LiDAR rate × mode
+as a simulated mission (:func:`teamd.mission.mission`), then MRPT's ``rbpf-slam`` on the
+reference runs' sensor logs (estimator ``ekf``; every LiDAR rate for the largest particle
+count, 5 Hz for the others), and writes one results directory::
+
+    runs/<world>-<estimator>-<mode>-<rate>hz/   the missions' own outputs (maps, logs, metrics)
+    slam/<world>-<mode>-<rate>hz-p<N>/robot_<id>/  rbpf-slam inputs and outputs
+    figures/*.png                              the paper's kinds of figures
+    results.json                               every number in RESULTS.md
+    RESULTS.md                                 tables, figures, targets, the command
+
+How the methods are compared (the same rule for both):
+
+- SLAM paths (start-pose frame) go into the team frame by the robot's true start pose, as do
+  SLAM's maps; this favours SLAM (it is given the frame TEAM has to build).
+- Localization error: position error against the truth, per robot and over all robots;
+  TEAM at the mission's pose samples, SLAM at every scan.
+- Final map error: each method's own map, merged over robots by summing log-odds (TEAM: the
+  sink's merged map; SLAM: each robot's final rbpf-slam grid, PNG → log-odds, placed by the start
+  pose), compared with the truth by :func:`teamd.grid.compare_maps`.
+- Map error over time: both methods' scans replayed at their own pose estimates through one
+  grid rule (:class:`teamd.eval.metrics.ScanReplay`).
+- CPU per scan: rbpf-slam's ``log_times.txt``; teamd's Localizer and OccupancyGrid timed here
+  on the same logs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import logging
+import math
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from teamd.agent import PoseHistory
+from teamd.errors import ConfigError
+from teamd.eval import metrics as em
+from teamd.eval.slam import (
+    MrptError,
+    SlamResult,
+    SlamSettings,
+    build_converter,
+    mrpt_missing,
+    run_rbpf_slam,
+)
+from teamd.grid import GridConfig, OccupancyGrid, TruthGrid, compare_maps, merge
+from teamd.localize import Localizer
+from teamd.mission import MissionSettings, mission
+from teamd.sim.export import write_carmen
+from teamd.sim.logs import SensorLog, read_sensor_log
+from teamd.sim.world import World, load_world
+
+__all__ = ["EvalSettings", "run"]
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+Estimator = Literal["paper", "fix", "ekf"]
+Mode = Literal["tdma", "concurrent"]
+
+# UWB: each range is the mean of 10 samples of σ = 0.10 m (paper Table II, eq. (1)).
+UWB_SIGMA_M = 0.10
+UWB_SAMPLES = 10
+CRLB_MIN_ANCHORS = 3
+LOC_BIN_S = 10.0
+CRLB_BIN_S = 60.0
+REFERENCE_ESTIMATOR: Estimator = "ekf"
+
+
+class EvalSettings(BaseModel):
+    """What ``teamd eval`` runs. Defaults are the full matrix; :meth:`quick` is the CI subset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    out_dir: Path = Path("teamd-eval")
+    worlds: tuple[str, ...] = ("corridor", "ymaze", "lavatube")
+    robots: int = Field(4, ge=1)
+    duration_s: float = Field(1500.0, gt=0)
+    speedup: float = Field(40.0, gt=0)
+    seed: int = Field(0, ge=0)
+    estimators: tuple[Estimator, ...] = ("paper", "ekf")
+    lidar_rates_hz: tuple[float, ...] = (5.0, 0.1)
+    modes: tuple[Mode, ...] = ("tdma", "concurrent")
+    slam: bool = True
+    slam_particles: tuple[int, ...] = (50, 1)
+    slam_jobs: int = Field(2, ge=1)
+    map_checkpoints: int = Field(25, ge=2)
+    quick: bool = False
+    command: str = ""  # recorded in RESULTS.md; the CLI fills it in
+
+    @classmethod
+    def quick_subset(cls, out_dir: Path = Path("teamd-eval-quick"), **kw: Any) -> EvalSettings:
+        """The CI subset: the corridor, 4 simulated minutes at 60×, 1- and 5-particle SLAM."""
+        base: dict[str, Any] = {
+            "out_dir": out_dir,
+            "worlds": ("corridor",),
+            "duration_s": 240.0,
+            "speedup": 60.0,
+            "modes": ("tdma",),
+            "slam_particles": (5, 1),
+            "map_checkpoints": 6,
+            "quick": True,
+        }
+        base.update(kw)
+        return cls(**base)
+
+
+# --- one method on one run -------------------------------------------------------------------
+
+
+@dataclass
+class MethodResult:
+    """One method (TEAM with an estimator, or RBPF with N particles) on one run's logs."""
+
+    label: str
+    world: str
+    mode: str
+    lidar_hz: float
+    loc: em.ErrorStats
+    loc_per_robot: dict[int, em.ErrorStats]
+    loc_curve: tuple[list[float], list[float]]  # bin start s, max error m
+    map_final: dict[str, float]
+    map_curve: list[em.MapSample]
+    map_grid: OccupancyGrid
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def row(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "world": self.world,
+            "mode": self.mode,
+            "lidar_hz": self.lidar_hz,
+            "loc": self.loc.as_dict(),
+            "loc_per_robot": {str(k): v.as_dict() for k, v in self.loc_per_robot.items()},
+            "loc_curve": {"t_s": self.loc_curve[0], "max_m": self.loc_curve[1]},
+            "map_final": self.map_final,
+            "map_curve": [_sample(x) for x in self.map_curve],
+            **self.extra,
+        }
+
+
+def _sample(s: em.MapSample) -> dict[str, float]:
+    return {
+        "t_s": s.t_s,
+        "absolute_pixel_error": s.absolute_pixel_error,
+        "normalised": s.normalised,
+        "explored_area_m2": s.explored_area_m2,
+        "coverage": s.coverage,
+        "known_error": s.known_error,
+    }
+
+
+@dataclass
+class Run:
+    world: str
+    estimator: Estimator
+    mode: Mode
+    lidar_hz: float
+    out_dir: Path
+    metrics: dict[str, Any]
+
+    @property
+    def key(self) -> str:
+        return run_key(self.world, self.estimator, self.mode, self.lidar_hz)
+
+
+def run_key(world: str, estimator: str, mode: str, lidar_hz: float) -> str:
+    return f"{world}-{estimator}-{mode}-{lidar_hz:g}hz"
+
+
+def _read_trajectories(path: Path) -> dict[int, FloatArray]:
+    """trajectories.csv → per robot (n, 7): t, true x y θ, est x y θ."""
+    rows: dict[int, list[list[float]]] = {}
+    with path.open(newline="") as f:
+        for rec in csv.DictReader(f):
+            rows.setdefault(int(rec["robot"]), []).append(
+                [
+                    float(rec["t"]),
+                    float(rec["true_x"]),
+                    float(rec["true_y"]),
+                    float(rec["true_theta"]),
+                    float(rec["est_x"]),
+                    float(rec["est_y"]),
+                    float(rec["est_theta"]),
+                ]
+            )
+    if not rows:
+        raise ConfigError(f"{path}: no trajectory rows")
+    return {rid: np.asarray(v) for rid, v in sorted(rows.items())}
+
+
+def _loc_summary(
+    per_robot_t: dict[int, FloatArray], per_robot_err: dict[int, FloatArray]
+) -> tuple[em.ErrorStats, dict[int, em.ErrorStats], tuple[list[float], list[float]]]:
+    stats = {rid: em.error_stats(e) for rid, e in per_robot_err.items()}
+    all_t = np.concatenate(list(per_robot_t.values()))
+    all_e = np.concatenate(list(per_robot_err.values()))
+    tb, eb = em.binned(all_t, all_e, LOC_BIN_S, "max")
+    return em.error_stats(all_e), stats, (tb.tolist(), eb.tolist())
+
+
+def _checkpoints(duration_s: float, n: int) -> FloatArray:
+    return np.linspace(duration_s / n, duration_s, n)
+
+
+def _scan_table(
+    slog: SensorLog, poses: dict[int, FloatArray]
+) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.float32]]:
+    """All robots' scans in one table: times, robot ids, the given poses, ranges."""
+    ts, who, ps, rs = [], [], [], []
+    for rid in slog.robot_ids:
+        rl = slog.robots[rid]
+        ts.append(rl.scan_t_s)
+        who.append(np.full(rl.n_scans, rid, dtype=np.float64))
+        ps.append(poses[rid])
+        rs.append(rl.scan_ranges_m)
+    return np.concatenate(ts), np.concatenate(who), np.concatenate(ps), np.concatenate(rs)
+
+
+def _replay(
+    truth: TruthGrid,
+    slog: SensorLog,
+    poses: dict[int, FloatArray],
+    duration_s: float,
+    n_checkpoints: int,
+) -> tuple[list[em.MapSample], em.ScanReplay]:
+    replay = em.ScanReplay(
+        truth,
+        slog.beam_angles_rad,
+        float(slog.meta.get("lidar_max_m", 3.5)),
+        float(slog.meta.get("lidar_min_m", 0.12)),
+    )
+    t, who, P, R = _scan_table(slog, poses)
+    return replay.run(t, who, P, R, _checkpoints(duration_s, n_checkpoints)), replay
+
+
+def _map_final_dict(grid: OccupancyGrid, truth: TruthGrid) -> dict[str, float]:
+    err = compare_maps(grid, truth)
+    return {
+        "absolute_pixel_error": float(err.absolute_pixel_error),
+        "normalised": err.normalised,
+        "coverage": err.coverage,
+        "known_error": err.known_error,
+        "occupied_f1": err.occupied_f1,
+        "explored_area_m2": grid.explored_area_m2(),
+    }
+
+
+def _truth(world: World) -> TruthGrid:
+    return TruthGrid(np.asarray(world.occupied), world.resolution_m, world.origin_xy)
+
+
+def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> MethodResult:
+    """TEAM's figures on one mission."""
+    traj = _read_trajectories(run.out_dir / "trajectories.csv")
+    per_t = {rid: a[:, 0] for rid, a in traj.items()}
+    per_e = {rid: em.position_errors(a[:, 1:3], a[:, 4:6]) for rid, a in traj.items()}
+    loc, per_robot, curve = _loc_summary(per_t, per_e)
+    truth = _truth(world)
+    # TEAM's pose at each scan, from the mission's pose samples (the agents' estimates).
+    poses = {
+        rid: em.interp_poses(slog.robots[rid].scan_t_s, traj[rid][:, 0], traj[rid][:, 4:7])
+        for rid in slog.robot_ids
+    }
+    curve_map, replay = _replay(truth, slog, poses, s.duration_s, s.map_checkpoints)
+    merged = OccupancyGrid.load_map_server(run.out_dir / "merged.yaml")
+    final = {k: float(v) for k, v in run.metrics["map"].items() if isinstance(v, int | float)}
+    agents = run.metrics.get("agents", {})
+    counters = {rid: a.get("counters", {}) for rid, a in agents.items() if isinstance(a, dict)}
+    crlb = _crlb(world, traj)
+    label = f"TEAM-{run.estimator}"
+    return MethodResult(
+        label=label,
+        world=run.world,
+        mode=run.mode,
+        lidar_hz=run.lidar_hz,
+        loc=loc,
+        loc_per_robot=per_robot,
+        loc_curve=curve,
+        map_final=final,
+        map_curve=curve_map,
+        map_grid=merged,
+        extra={
+            "estimator": run.estimator,
+            "crlb": crlb,
+            "agent_counters": counters,
+            "wall_s": float(run.metrics.get("wall_s", math.nan)),
+            "replay_integrate_ms_median": _median_ms(replay.integrate_s),
+        },
+    )
+
+
+def _median_ms(values_s: Sequence[float]) -> float:
+    return float(np.median(values_s) * 1e3) if len(values_s) else 0.0
+
+
+def _crlb(world: World, traj: dict[int, FloatArray]) -> dict[str, Any]:
+    """RMSE against the Cramér–Rao bound where ≥ 3 anchors are in line of sight."""
+    sigma = UWB_SIGMA_M / math.sqrt(UWB_SAMPLES)
+    ids = sorted(traj)
+    n = min(a.shape[0] for a in traj.values())
+    if len(ids) < CRLB_MIN_ANCHORS + 1 or n == 0:
+        return {"valid_fraction": 0.0, "note": "fewer than 4 robots: no 3-anchor geometry"}
+    true = np.stack([traj[r][:n, 1:3] for r in ids])  # (R, n, 2)
+    est = np.stack([traj[r][:n, 4:6] for r in ids])
+    t = traj[ids[0]][:n, 0]
+    all_err, all_bound, all_t = [], [], []
+    for i in range(len(ids)):
+        others = [j for j in range(len(ids)) if j != i]
+        P = true[i]
+        anchors = np.transpose(true[others], (1, 0, 2))  # (n, k, 2)
+        los = np.stack([world.line_of_sight_many(P, true[j]) for j in others], axis=1)  # (n, k)
+        bound, valid = em.crlb_series(P, anchors, los, sigma, CRLB_MIN_ANCHORS)
+        err = em.position_errors(P, est[i])
+        all_err.append(err[valid])
+        all_bound.append(bound[valid])
+        all_t.append(t[valid])
+    e, b, tt = np.concatenate(all_err), np.concatenate(all_bound), np.concatenate(all_t)
+    out: dict[str, Any] = {
+        "sigma_m": sigma,
+        "valid_fraction": float(e.size / (n * len(ids))),
+    }
+    if e.size == 0:
+        return out
+    rmse = em.rmse(e)
+    bound_rms = em.rmse(b)
+    tb, eb = em.binned(tt, e, CRLB_BIN_S, "rms")
+    _, bb = em.binned(tt, b, CRLB_BIN_S, "rms")
+    ratio_bins = eb / bb
+    out.update(
+        {
+            "rmse_m": rmse,
+            "bound_rms_m": bound_rms,
+            "ratio": rmse / bound_rms,
+            "curve": {"t_s": tb.tolist(), "rmse_m": eb.tolist(), "bound_m": bb.tolist()},
+            "bins_within_1_5": float(np.mean(ratio_bins <= 1.5)),
+        }
+    )
+    return out
+
+
+def slam_result(
+    run: Run,
+    world: World,
+    slog: SensorLog,
+    results: dict[int, SlamResult],
+    s: EvalSettings,
+) -> MethodResult:
+    """RBPF's figures from its per-robot runs on ``run``'s logs."""
+    per_t, per_e, poses = {}, {}, {}
+    grids = []
+    cfg = GridConfig(resolution_m=world.resolution_m)
+    for rid, res in results.items():
+        rl = slog.robots[rid]
+        if res.n_steps != rl.n_scans:
+            raise MrptError(
+                f"robot {rid}: rbpf-slam has {res.n_steps} steps, log {rl.n_scans} scans"
+            )
+        team = em.compose_se2(rl.start_pose, res.path_local)
+        poses[rid] = team
+        per_t[rid] = rl.scan_t_s
+        per_e[rid] = em.position_errors(rl.scan_true_pose[:, :2], team[:, :2])
+        grids.append(
+            em.grid_from_probability_image(res.map_gray, res.map_limits_m, rl.start_pose, cfg)
+        )
+    loc, per_robot, curve = _loc_summary(per_t, per_e)
+    truth = _truth(world)
+    merged = merge(grids, config=cfg)
+    curve_map, _ = _replay(truth, slog, poses, s.duration_s, s.map_checkpoints)
+    particles = next(iter(results.values())).particles
+    steps = np.concatenate([r.step_ms for r in results.values()])
+    ins = np.concatenate([r.inserted for r in results.values()])
+    # A step where the PF ran costs milliseconds; one it skips (moved < 0.2 m / 10°) a few µs.
+    processed = steps > 0.1
+    timing = {
+        "steps": int(steps.size),
+        "processed_steps": int(processed.sum()),
+        "process_scan_ms_mean": float(steps[processed].mean()) if processed.any() else 0.0,
+        "process_scan_ms_median": float(np.median(steps[processed])) if processed.any() else 0.0,
+        "update_map_ms_mean": float(steps[ins].mean()) if ins.any() else 0.0,
+        "per_input_scan_ms_mean": float(steps.mean()),
+        "wall_s": float(sum(r.wall_s for r in results.values())),
+    }
+    return MethodResult(
+        label=f"RBPF-{particles}",
+        world=run.world,
+        mode=run.mode,
+        lidar_hz=run.lidar_hz,
+        loc=loc,
+        loc_per_robot=per_robot,
+        loc_curve=curve,
+        map_final=_map_final_dict(merged, truth),
+        map_curve=curve_map,
+        map_grid=merged,
+        extra={"particles": particles, "timing": timing},
+    )
+
+
+# --- teamd CPU per scan (Table I) ------------------------------------------------------------
+
+
+def _range_rounds(slog: SensorLog, rid: int) -> list[tuple[float, FloatArray, FloatArray]]:
+    """Rounds of averaged ranges from the log: per 0.5 s slot and peer, the mean of the
+    finite samples; a round is a slot with ≥ 3 peers; anchors at the peers' true positions."""
+    rl = slog.robots[rid]
+    ok = np.isfinite(rl.range_m)
+    t, peer, r = rl.range_t_s[ok], rl.range_peer[ok], rl.range_m[ok]
+    slot = np.floor(t / 0.5).astype(np.int64)
+    rounds = []
+    for k in np.unique(slot):
+        sel = slot == k
+        peers = np.unique(peer[sel])
+        if peers.size < 3:
+            continue
+        tk = float(t[sel].mean())
+        anchors, ranges = [], []
+        for p in peers:
+            other = slog.robots.get(int(p))
+            if other is None:
+                continue
+            xy = em.interp_poses([tk], other.odom_t_s, other.true_pose)[0, :2]
+            anchors.append(xy)
+            ranges.append(float(r[sel & (peer == p)].mean()))
+        if len(ranges) >= 3:
+            rounds.append((tk, np.asarray(anchors), np.asarray(ranges)))
+    return rounds
+
+
+def team_cpu(slog: SensorLog, estimator: Estimator, truth: TruthGrid) -> dict[str, float]:
+    """teamd's per-scan costs on a run's logs, measured: Localizer.update_ranges per round
+    ("trilaterate"), OccupancyGrid.integrate_scan per scan ("update map"), and the agent's
+    whole per-scan path, pose lookup in the pose history plus integration ("process scan")."""
+    tri: list[float] = []
+    upd: list[float] = []
+    proc: list[float] = []
+    sigma = UWB_SIGMA_M / math.sqrt(UWB_SAMPLES)
+    max_m = float(slog.meta.get("lidar_max_m", 3.5))
+    min_m = float(slog.meta.get("lidar_min_m", 0.12))
+    for rid in slog.robot_ids:
+        rl = slog.robots[rid]
+        loc = Localizer(tuple(float(v) for v in rl.start_pose), estimator=estimator)  # type: ignore[arg-type]
+        for tk, A, r in _range_rounds(slog, rid)[:200]:
+            k = 3 if estimator == "paper" else A.shape[0]
+            t0 = time.perf_counter()
+            loc.update_ranges(A[:k], r[:k], np.full(k, sigma), tk)
+            tri.append(time.perf_counter() - t0)
+        grid = OccupancyGrid(GridConfig(resolution_m=truth.resolution_m))
+        hist = PoseHistory()
+        for k in range(rl.true_pose.shape[0]):
+            hist.append(float(rl.odom_t_s[k]), tuple(float(v) for v in rl.true_pose[k]))  # type: ignore[arg-type]
+        n = min(rl.n_scans, 400)
+        for k in range(n):
+            t0 = time.perf_counter()
+            pose = hist.at(float(rl.scan_t_s[k]), 0.1)
+            t1 = time.perf_counter()
+            if pose is None:
+                continue
+            grid.integrate_scan(pose, rl.scan_ranges_m[k], slog.beam_angles_rad, max_m, min_m)
+            t2 = time.perf_counter()
+            upd.append(t2 - t1)
+            proc.append(t2 - t0)
+    return {
+        "trilaterate_ms_median": _median_ms(tri),
+        "trilaterate_n": float(len(tri)),
+        "update_map_ms_median": _median_ms(upd),
+        "process_scan_ms_median": _median_ms(proc),
+        "process_scan_ms_mean": float(np.mean(proc) * 1e3) if proc else 0.0,
+        "scans_n": float(len(proc)),
+    }
+
+
+# --- orchestration ---------------------------------------------------------------------------
+
+
+def _mission(s: EvalSettings, world: str, est: Estimator, mode: Mode, hz: float) -> Run:
+    out = s.out_dir / "runs" / run_key(world, est, mode, hz)
+    ms = MissionSettings(
+        world=world,
+        robots=s.robots,
+        duration_s=s.duration_s,
+        speedup=s.speedup,
+        mode=mode,
+        estimator=est,
+        lidar_rate_hz=hz,
+        seed=s.seed,
+        out_dir=out,
+        progress=False,
+        sample_hz=10.0,
+    )
+    log.info("mission %s", out.name)
+    result = asyncio.run(mission(ms))
+    return Run(world, est, mode, hz, out, dict(result.metrics))
+
+
+def _slam_runs(
+    s: EvalSettings, run: Run, slog: SensorLog, particles: int, converter: Path
+) -> dict[int, SlamResult]:
+    base = s.out_dir / "slam" / f"{run.world}-{run.mode}-{run.lidar_hz:g}hz-p{particles}"
+    settings = SlamSettings(
+        particles=particles, max_range_m=float(slog.meta.get("lidar_max_m", 3.5))
+    )
+
+    def one(rid: int) -> SlamResult:
+        carmen = write_carmen(slog, rid, base / f"robot_{rid}" / "robot.log")
+        return run_rbpf_slam(carmen, base / f"robot_{rid}", settings, converter, robot_id=rid)
+
+    with ThreadPoolExecutor(max_workers=s.slam_jobs) as pool:
+        done = list(pool.map(one, slog.robot_ids))
+    return {r.robot_id: r for r in done}
+
+
+def run(s: EvalSettings) -> Path:
+    """Run the matrix and write the results directory; returns the path of RESULTS.md."""
+    t_start = time.monotonic()
+    s.out_dir.mkdir(parents=True, exist_ok=True)
+    worlds = {w: load_world(w, seed=s.seed, n_robots=s.robots) for w in s.worlds}
+    methods: list[MethodResult] = []
+    cpu: dict[str, Any] = {}
+    skipped: list[str] = []
+    wall: dict[str, float] = {}
+    reason = mrpt_missing() if s.slam else "SLAM rows disabled (slam=False)"
+    converter: Path | None = None
+    if reason is None:
+        try:
+            converter = build_converter(s.out_dir / "bin")
+        except MrptError as exc:
+            reason = f"MRPT baseline unavailable: {exc}"
+    if reason is not None:
+        log.warning("%s; the SLAM rows are skipped", reason)
+        skipped.append(reason)
+    top = max(s.slam_particles) if s.slam_particles else 0
+    for w in s.worlds:
+        world = worlds[w]
+        for mode in s.modes:
+            for hz in s.lidar_rates_hz:
+                for est in s.estimators:
+                    t0 = time.monotonic()
+                    run_ = _mission(s, w, est, mode, hz)
+                    wall[run_.key] = time.monotonic() - t0
+                    slog = read_sensor_log(run_.out_dir / "logs")
+                    methods.append(team_result(run_, world, slog, s))
+                    if hz == max(s.lidar_rates_hz):
+                        cpu[f"{w}-{mode}-TEAM-{est}"] = team_cpu(slog, est, _truth(world))
+                    if est != REFERENCE_ESTIMATOR or converter is None:
+                        continue
+                    for p in s.slam_particles:
+                        if hz != max(s.lidar_rates_hz) and p != top:
+                            continue
+                        t0 = time.monotonic()
+                        res = _slam_runs(s, run_, slog, p, converter)
+                        wall[f"{w}-{mode}-{hz:g}hz-rbpf{p}"] = time.monotonic() - t0
+                        m = slam_result(run_, world, slog, res, s)
+                        methods.append(m)
+                        if hz == max(s.lidar_rates_hz):
+                            cpu[f"{w}-{mode}-RBPF-{p}"] = m.extra["timing"]
+    wall_total = time.monotonic() - t_start
+    results = {
+        "settings": json.loads(s.model_dump_json()),
+        "command": s.command or _default_command(s),
+        "python": sys.version.split()[0],
+        "skipped": skipped,
+        "methods": [m.row() for m in methods],
+        "cpu": cpu,
+        "wall_s": {**wall, "total": wall_total},
+    }
+    results["targets"] = targets(results)
+    (s.out_dir / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
+    return write_report(s.out_dir, results, methods, worlds)
+
+
+def _default_command(s: EvalSettings) -> str:
+    parts = ["teamd", "eval", "--out", shlex.quote(str(s.out_dir))]
+    if s.quick:
+        parts.append("--quick")
+    return " ".join(parts)
+
+
+# --- targets ---------------------------------------------------------------------------------
+
+
+def _find(rows: list[dict[str, Any]], **kw: Any) -> dict[str, Any] | None:
+    for r in rows:
+        if all(r.get(k) == v for k, v in kw.items()):
+            return r
+    return None
+
+
+def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target of the issue, with the measured ratio and whether it is met (None: the
+    rows it needs were not run)."""
+    rows: list[dict[str, Any]] = results["methods"]
+    st = results["settings"]
+    hz5 = max(st["lidar_rates_hz"])
+    hzlo = min(st["lidar_rates_hz"])
+    top = f"RBPF-{max(st['slam_particles'])}" if st["slam_particles"] else "RBPF"
+    team = f"TEAM-{REFERENCE_ESTIMATOR}"
+    out: list[dict[str, Any]] = []
+
+    def add(name: str, world: str, mode: str, value: float | None, limit: float) -> None:
+        out.append(
+            {
+                "target": name,
+                "world": world,
+                "mode": mode,
+                "ratio": value,
+                "limit": limit,
+                "met": None if value is None else bool(value <= limit),
+            }
+        )
+
+    for w in st["worlds"]:
+        for mode in st["modes"]:
+            t = _find(rows, label=team, world=w, mode=mode, lidar_hz=hz5)
+            b = _find(rows, label=top, world=w, mode=mode, lidar_hz=hz5)
+            if w in ("corridor", "lavatube"):
+                v = (
+                    t["loc"]["max_m"] / b["loc"]["max_m"]
+                    if t and b and b["loc"]["max_m"] > 0
+                    else None
+                )
+                add(f"max loc error {team} / {top}", w, mode, v, 0.5)
+            if w in ("corridor", "ymaze"):
+                lim = 0.72 if w == "corridor" else 1.0
+                v = None
+                if t and b and b["map_final"]["absolute_pixel_error"] > 0:
+                    v = (
+                        t["map_final"]["absolute_pixel_error"]
+                        / b["map_final"]["absolute_pixel_error"]
+                    )
+                add(f"map error {team} / {top}", w, mode, v, lim)
+            ct = results["cpu"].get(f"{w}-{mode}-{team}")
+            cb = results["cpu"].get(f"{w}-{mode}-{top}")
+            v = None
+            if ct and cb and cb["process_scan_ms_mean"] > 0:
+                v = ct["process_scan_ms_mean"] / cb["process_scan_ms_mean"]
+            add(f"process-scan CPU {team} / {top}", w, mode, v, 0.1)
+            lo = _find(rows, label=team, world=w, mode=mode, lidar_hz=hzlo)
+            v = None
+            if hzlo != hz5 and t and lo and t["map_final"]["absolute_pixel_error"] > 0:
+                v = lo["map_final"]["absolute_pixel_error"] / t["map_final"]["absolute_pixel_error"]
+            add(f"map error {team} {hzlo:g} Hz / {hz5:g} Hz", w, mode, v, 1.5)
+            v = None
+            if t and "ratio" in t.get("crlb", {}):
+                v = float(t["crlb"]["ratio"])
+            add(f"loc RMSE {team} / CRLB (≥3 LOS anchors)", w, mode, v, 1.5)
+    limit_s = 180.0 if st["quick"] else 1800.0
+    add("wall time / limit", "all", "all", results["wall_s"]["total"] / limit_s, 1.0)
+    return out
+
+
+# --- figures and RESULTS.md ------------------------------------------------------------------
+
+
+def _label(m: MethodResult) -> str:
+    return f"{m.label} ({m.lidar_hz:g} Hz)"
+
+
+def _pick(
+    methods: list[MethodResult], label: str, world: str, mode: str, hz: float
+) -> MethodResult | None:
+    for m in methods:
+        if (m.label, m.world, m.mode, m.lidar_hz) == (label, world, mode, hz):
+            return m
+    return None
+
+
+def _maps_figure(
+    path: Path, panels: list[tuple[str, OccupancyGrid]], truth: TruthGrid, title: str
+) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    if not panels:
+        return None
+    images = [(name, grid.render(truth=truth)) for name, grid in panels]
+    h, w = images[0][1].shape[:2]
+    wide = w > 3 * h  # the corridor: stack the maps vertically
+    n = len(images)
+    if wide:
+        fig, axes = plt.subplots(n, 1, figsize=(12, 1.2 + 1.6 * n), squeeze=False)
+    else:
+        fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.8), squeeze=False)
+    for ax, (name, img) in zip(axes.ravel(), images, strict=True):
+        ax.imshow(img, interpolation="nearest")
+        ax.set_title(name, fontsize=9)
+        ax.set_axis_off()
+    fig.suptitle(title + " (true walls in red)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _curves_figure(
+    path: Path,
+    series: list[tuple[str, Sequence[float], Sequence[float]]],
+    ylabel: str,
+    title: str,
+    *,
+    second: list[tuple[str, Sequence[float], Sequence[float]]] | None = None,
+    second_label: str = "",
+) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    if not series:
+        return None
+    rows = 2 if second else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(7.5, 3.2 * rows), squeeze=False, sharex=True)
+    for name, x, y in series:
+        axes[0, 0].plot(np.asarray(x) / 60.0, y, label=name, linewidth=1.2)
+    axes[0, 0].set_ylabel(ylabel)
+    axes[0, 0].set_title(title, fontsize=10)
+    axes[0, 0].grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    if second:
+        for name, x, y in second:
+            axes[1, 0].plot(np.asarray(x) / 60.0, y, label=name, linewidth=1.2)
+        axes[1, 0].set_ylabel(second_label)
+        axes[1, 0].grid(alpha=0.3)
+        axes[1, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("simulated time (min)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_figures(
+    out_dir: Path, results: dict[str, Any], methods: list[MethodResult], worlds: dict[str, World]
+) -> dict[str, list[Path]]:
+    """The paper's kinds of figures, per world and mode; returns {section: [paths]}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    fig_dir = out_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    st = results["settings"]
+    hz5, hzlo = max(st["lidar_rates_hz"]), min(st["lidar_rates_hz"])
+    top = f"RBPF-{max(st['slam_particles'])}" if st["slam_particles"] else "RBPF"
+    one = f"RBPF-{min(st['slam_particles'])}" if st["slam_particles"] else "RBPF"
+    ref = f"TEAM-{REFERENCE_ESTIMATOR}"
+    out: dict[str, list[Path]] = {}
+
+    def keep(section: str, p: Path | None) -> None:
+        if p is not None:
+            out.setdefault(section, []).append(p)
+
+    for w in st["worlds"]:
+        truth = _truth(worlds[w])
+        for mode in st["modes"]:
+            tag = f"{w}_{mode}"
+            at5 = [m for m in methods if (m.world, m.mode, m.lidar_hz) == (w, mode, hz5)]
+            main = [m for m in at5 if m.label in (top, *(f"TEAM-{e}" for e in st["estimators"]))]
+            keep(
+                "maps",
+                _maps_figure(
+                    fig_dir / f"maps_{tag}.png",
+                    [(_label(m), m.map_grid) for m in main],
+                    truth,
+                    f"{w}, {mode}: merged maps",
+                ),
+            )
+            keep(
+                "loc",
+                _curves_figure(
+                    fig_dir / f"loc_error_{tag}.png",
+                    [(_label(m), *m.loc_curve) for m in at5],
+                    "max position error (m)",
+                    f"{w}, {mode}: localization error ({LOC_BIN_S:g} s bins, max over robots)",
+                ),
+            )
+            keep(
+                "map",
+                _curves_figure(
+                    fig_dir / f"map_error_{tag}.png",
+                    [
+                        (_label(m), [c.t_s for c in m.map_curve],
+                         [c.absolute_pixel_error for c in m.map_curve])
+                        for m in at5
+                    ],
+                    "absolute pixel error (cells)",
+                    f"{w}, {mode}: map error against the truth (replayed)",
+                    second=[
+                        (_label(m), [c.t_s for c in m.map_curve],
+                         [c.explored_area_m2 for c in m.map_curve])
+                        for m in at5
+                    ],
+                    second_label="explored area (m²)",
+                ),
+            )  # fmt: skip
+            if hzlo != hz5:
+                lo = [
+                    m
+                    for m in (
+                        _pick(methods, top, w, mode, hzlo),
+                        _pick(methods, ref, w, mode, hzlo),
+                    )
+                    if m is not None
+                ]
+                keep(
+                    "throttled",
+                    _maps_figure(
+                        fig_dir / f"throttled_{tag}.png",
+                        [(_label(m), m.map_grid) for m in lo],
+                        truth,
+                        f"{w}, {mode}: LiDAR throttled to {hzlo:g} Hz",
+                    ),
+                )
+            pair = [
+                m
+                for m in (_pick(methods, one, w, mode, hz5), _pick(methods, ref, w, mode, hz5))
+                if m is not None
+            ]
+            if one != top and len(pair) == 2:
+                keep(
+                    "one_particle",
+                    _maps_figure(
+                        fig_dir / f"rbpf1_{tag}.png",
+                        [(_label(m), m.map_grid) for m in pair],
+                        truth,
+                        f"{w}, {mode}: SLAM with {min(st['slam_particles'])} particle beside TEAM",
+                    ),
+                )
+            team = _pick(methods, ref, w, mode, hz5)
+            crlb = team.extra.get("crlb", {}) if team else {}
+            if "curve" in crlb:
+                c = crlb["curve"]
+                keep(
+                    "crlb",
+                    _curves_figure(
+                        fig_dir / f"crlb_{tag}.png",
+                        [
+                            (f"{ref} RMSE", c["t_s"], c["rmse_m"]),
+                            ("Cramér–Rao bound (true positions)", c["t_s"], c["bound_m"]),
+                        ],
+                        "position RMSE (m)",
+                        f"{w}, {mode}: RMSE vs CRLB, ≥ 3 anchors in LOS ({CRLB_BIN_S:g} s bins)",
+                    ),
+                )
+    return out
+
+
+def _f(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        return str(x)
+    if isinstance(x, float):
+        if not math.isfinite(x):
+            return "∞"
+        return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.0f}"
+    return str(x)
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_f(v) for v in r) + " |" for r in rows]
+    return lines
+
+
+def write_report(
+    out_dir: Path, results: dict[str, Any], methods: list[MethodResult], worlds: dict[str, World]
+) -> Path:
+    """Write the figures and RESULTS.md (every number from ``results``); returns its path."""
+    figs = write_figures(out_dir, results, methods, worlds)
+    st = results["settings"]
+    rows = results["methods"]
+    md: list[str] = ["# teamd evaluation results", ""]
+    md += [
+        "Generated by `teamd.eval.harness` — do not edit by hand. Command:",
+        "",
+        "```",
+        results["command"],
+        "```",
+        "",
+        f"Matrix: worlds {', '.join(st['worlds'])}; {st['robots']} robots; "
+        f"{st['duration_s']:g} simulated s at {st['speedup']:g}× speed-up; seed {st['seed']}; "
+        f"estimators {', '.join(st['estimators'])}; LiDAR "
+        f"{', '.join(f'{h:g}' for h in st['lidar_rates_hz'])} Hz; modes {', '.join(st['modes'])}; "
+        f"SLAM: MRPT rbpf-slam, PF_algorithm 2 (optimal proposal), "
+        f"{', '.join(str(p) for p in st['slam_particles'])} particles, on the "
+        f"`{REFERENCE_ESTIMATOR}` runs' sensor logs. Total wall time "
+        f"{results['wall_s']['total']:.0f} s. The machine is shared with other jobs: CPU "
+        "figures are noisy.",
+        "",
+    ]
+    for reason in results["skipped"]:
+        md += [f"> **Skipped:** {reason}", ""]
+    md += ["## Targets", ""]
+    md += _table(
+        ["target", "world", "mode", "measured ratio", "limit", "met"],
+        [
+            (t["target"], t["world"], t["mode"], t["ratio"], t["limit"], t["met"])
+            for t in results["targets"]
+        ],
+    )
+    md += ["", "## Localization error (m)", ""]
+    md += _table(
+        ["world", "mode", "LiDAR Hz", "method", "max", "mean", "p95", "RMSE", "samples"],
+        [
+            (r["world"], r["mode"], r["lidar_hz"], r["label"], r["loc"]["max_m"],
+             r["loc"]["mean_m"], r["loc"]["p95_m"], r["loc"]["rmse_m"], r["loc"]["n"])
+            for r in rows
+        ],
+    )  # fmt: skip
+    md += [
+        "",
+        "TEAM at the mission's pose samples (10 Hz, every robot), RBPF at every scan (mean pose "
+        "of the particles, placed by the true start pose).",
+        "",
+        "## Final map error against the truth",
+        "",
+    ]
+    md += _table(
+        ["world", "mode", "LiDAR Hz", "method", "absolute pixel error", "normalised",
+         "coverage", "known-cell error", "explored m²"],
+        [
+            (r["world"], r["mode"], r["lidar_hz"], r["label"],
+             int(r["map_final"]["absolute_pixel_error"]), r["map_final"]["normalised"],
+             r["map_final"]["coverage"], r["map_final"]["known_error"],
+             r["map_final"]["explored_area_m2"])
+            for r in rows
+        ],
+    )  # fmt: skip
+    md += [
+        "",
+        "Absolute pixel error: truth cells whose class (unknown/free/occupied) differs in the "
+        "merged map (the paper's metric; unexplored cells count as errors). TEAM: the sink's "
+        "merged map; RBPF: the robots' final rbpf-slam grids, probability → log-odds, summed.",
+        "",
+        "## CPU time per scan (ms; the paper's Table I)",
+        "",
+    ]
+    cpu_rows: list[Sequence[Any]] = []
+    for key, c in results["cpu"].items():
+        if "trilaterate_ms_median" in c:
+            cpu_rows.append((key, c["trilaterate_ms_median"], c["update_map_ms_median"],
+                             c["process_scan_ms_mean"], int(c["scans_n"])))  # fmt: skip
+        else:
+            cpu_rows.append((key, "–", c["update_map_ms_mean"], c["process_scan_ms_mean"],
+                             c["processed_steps"]))  # fmt: skip
+    md += _table(["run / method", "trilaterate", "update map", "process scan", "scans"], cpu_rows)
+    md += [
+        "",
+        "teamd: `Localizer.update_ranges` per round of ranges from the log (median), "
+        "`OccupancyGrid.integrate_scan` per scan (median), and the agent's per-scan path (pose "
+        "lookup + integration, mean), timed in this process. RBPF: rbpf-slam's own "
+        "`log_times.txt`; update map = mean of steps that inserted a frame, process scan = mean "
+        "of steps where the filter ran (> 0.1 ms; skipped steps cost a few µs).",
+        "",
+        "## Localization RMSE against the Cramér–Rao bound",
+        "",
+    ]
+    crlb_rows = []
+    for r in rows:
+        c = r.get("crlb")
+        if c and "ratio" in c:
+            crlb_rows.append((r["world"], r["mode"], r["lidar_hz"], r["label"], c["rmse_m"],
+                              c["bound_rms_m"], c["ratio"], c["bins_within_1_5"],
+                              c["valid_fraction"]))  # fmt: skip
+    md += _table(
+        ["world", "mode", "LiDAR Hz", "method", "RMSE m", "bound m", "ratio",
+         "60 s bins ≤ 1.5×", "time with ≥ 3 LOS anchors"],
+        crlb_rows,
+    )  # fmt: skip
+    md += [
+        "",
+        f"Bound: √tr((HᵀR⁻¹H)⁻¹) from the true positions of the robots in line of sight, σ = "
+        f"{UWB_SIGMA_M:g} m / √{UWB_SAMPLES} per averaged range (baselines.md §6.2); it ignores "
+        "the anchors' own position errors, which TEAM's moving anchors carry.",
+        "",
+        "## Agents' scan handling (TEAM runs)",
+        "",
+    ]
+    agent_rows = []
+    for r in rows:
+        counters = r.get("agent_counters")
+        if not counters:
+            continue
+        names = ("scans", "scans_integrated", "scans_unsynced", "fixes", "fallbacks")
+        tot = {k: sum(int(c.get(k, 0)) for c in counters.values()) for k in names}
+        agent_rows.append((r["world"], r["mode"], r["lidar_hz"], r["label"], tot["scans"],
+                           tot["scans_integrated"], tot["scans_unsynced"], tot["fixes"],
+                           tot["fallbacks"], r.get("wall_s")))  # fmt: skip
+    md += _table(
+        ["world", "mode", "LiDAR Hz", "method", "scans read", "integrated", "unsynced",
+         "fixes", "fallbacks", "mission wall s"],
+        agent_rows,
+    )  # fmt: skip
+    titles = {
+        "maps": "Merged maps (SLAM beside TEAM)",
+        "loc": "Localization error against time",
+        "map": "Map error and explored area against time",
+        "throttled": "LiDAR throttled",
+        "one_particle": "SLAM with 1 particle beside TEAM",
+        "crlb": "RMSE against the Cramér–Rao bound",
+    }
+    md += ["", "## Figures", ""]
+    for section, title in titles.items():
+        paths = figs.get(section, [])
+        if not paths:
+            continue
+        md += [f"### {title}", ""]
+        md += [f"![{p.stem}](figures/{p.name})" for p in paths]
+        md += [""]
+    md += ["## Wall time (s)", ""]
+    md += _table(["step", "s"], [(k, v) for k, v in results["wall_s"].items()])
+    md += [""]
+    path = out_dir / "RESULTS.md"
+    path.write_text("\n".join(md))
+    return path
+
+
+def publish(results_md: Path, docs_dir: Path) -> Path:
+    """Copy RESULTS.md and its figures into ``docs_dir`` (``docs/RESULTS.md``,
+    ``docs/results/figures/``), rewriting the figure links; returns the new RESULTS.md."""
+    import shutil
+
+    fig_src = results_md.parent / "figures"
+    fig_dst = docs_dir / "results" / "figures"
+    fig_dst.mkdir(parents=True, exist_ok=True)
+    for png_path in sorted(fig_src.glob("*.png")):
+        shutil.copy2(png_path, fig_dst / png_path.name)
+    text = results_md.read_text().replace("](figures/", "](results/figures/")
+    out = docs_dir / "RESULTS.md"
+    out.write_text(text)
+    return out
