@@ -12,9 +12,16 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from teamd.errors import ConfigError
+from teamd.errors import ConfigError, ScheduleError
 from teamd.mesh import MeshSettings
 
 __all__ = [
@@ -84,6 +91,24 @@ class AgentConfig(_Strict):
     devices: HardwareDevices | SimDevices = Field(
         default_factory=HardwareDevices, discriminator="kind"
     )
+
+    @model_validator(mode="after")
+    def _schedule_allowed(self) -> AgentConfig:
+        # The paper's bounds on W (Table III): longer than collecting the ranges, shorter than
+        # driving out of radio range. TdmaSchedule raises ScheduleError; here it is a config error.
+        from teamd.tdma_clock import ScheduleLimits, TdmaSchedule
+
+        try:
+            TdmaSchedule(
+                [self.robot_id],
+                window_s=self.window_s,
+                buffer_s=self.buffer_s,
+                mode=self.mode,
+                limits=ScheduleLimits(range_samples=self.ranging_samples),
+            )
+        except ScheduleError as exc:
+            raise ValueError(str(exc)) from exc
+        return self
 
     @field_validator("initial_pose")
     @classmethod

@@ -273,6 +273,7 @@ class RobotView:
     pose_bytes: int = 0
     tile_bytes: int = 0
     appearances: int = 0
+    tile_keys: set[TileKey] = field(default_factory=set)  # the tiles held of this robot
     trajectory: deque[tuple[float, float, float]] = field(
         default_factory=lambda: deque(maxlen=20000)
     )  # (t_s, x_m, y_m), thinned to _TRAJ_STEP_M / _TRAJ_STEP_S
@@ -350,7 +351,7 @@ class Sink:
                 except WireError as exc:
                     self.drops.count(exc, DropReason.TILE_DATA)
                     continue
-                self._view(robot)
+                self._view(robot).tile_keys.add(tkey)
             self._refresh()
             log.info("sink: resumed %d tiles from %s", len(records), config.state_dir)
 
@@ -431,6 +432,7 @@ class Sink:
             self.counters.tiles_duplicate += 1
             return
         v.tiles += 1
+        v.tile_keys.add(tkey)
         self.counters.tiles_applied += 1
         self._generation += 1
         if self.store is not None:
@@ -479,6 +481,7 @@ class Sink:
                 "moving": None if p is None else p.moving,
                 "poses": v.poses,
                 "tiles": v.tiles,
+                "tiles_held": len(v.tile_keys),
                 "pose_bytes": v.pose_bytes,
                 "tile_bytes": v.tile_bytes,
             }

@@ -85,6 +85,8 @@ def test_config_typo_names_file_and_key(tmp_path: Path) -> None:
     [
         ("robot_id = -1\n", "robot_id"),
         ("robot_id = 1\nwindow_s = 0\n", "window_s"),
+        ("robot_id = 1\nwindow_s = 0.4\n", "too short"),
+        ("robot_id = 1\nwindow_s = 120\n", "too long"),
         ("robot_id = 1\ninitial_pose = [0.0, nan, 0.0]\n", "initial_pose"),
         ("robot_id = 1\nteam = 'a/b'\n", "team"),
         ("robot_id = 1\n[devices]\nkind = 'gazebo'\n", "devices"),

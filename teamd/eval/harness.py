@@ -414,12 +414,13 @@ def slam_result(
 
 
 def _range_rounds(slog: SensorLog, rid: int) -> list[tuple[float, FloatArray, FloatArray]]:
-    """Rounds of averaged ranges from the log: per 0.5 s slot and peer, the mean of the
-    finite samples; a round is a slot with ≥ 3 peers; anchors at the peers' true positions."""
+    """Rounds of averaged ranges from the log: per 2 s slot and peer, the mean of the finite
+    samples (an agent ranges its anchors one after another, 0.5 s each); a round is a slot
+    with ≥ 3 peers; anchors at the peers' true positions."""
     rl = slog.robots[rid]
     ok = np.isfinite(rl.range_m)
     t, peer, r = rl.range_t_s[ok], rl.range_peer[ok], rl.range_m[ok]
-    slot = np.floor(t / 0.5).astype(np.int64)
+    slot = np.floor(t / 2.0).astype(np.int64)
     rounds = []
     for k in np.unique(slot):
         sel = slot == k
@@ -452,7 +453,8 @@ def team_cpu(slog: SensorLog, estimator: Estimator, truth: TruthGrid) -> dict[st
     min_m = float(slog.meta.get("lidar_min_m", 0.12))
     for rid in slog.robot_ids:
         rl = slog.robots[rid]
-        loc = Localizer(tuple(float(v) for v in rl.start_pose), estimator=estimator)  # type: ignore[arg-type]
+        x0, y0, th0 = (float(v) for v in rl.start_pose)
+        loc = Localizer((x0, y0, th0), estimator=estimator)
         for tk, A, r in _range_rounds(slog, rid)[:200]:
             k = 3 if estimator == "paper" else A.shape[0]
             t0 = time.perf_counter()
@@ -460,12 +462,16 @@ def team_cpu(slog: SensorLog, estimator: Estimator, truth: TruthGrid) -> dict[st
             tri.append(time.perf_counter() - t0)
         grid = OccupancyGrid(GridConfig(resolution_m=truth.resolution_m))
         hist = PoseHistory()
-        for k in range(rl.true_pose.shape[0]):
-            hist.append(float(rl.odom_t_s[k]), tuple(float(v) for v in rl.true_pose[k]))  # type: ignore[arg-type]
-        n = min(rl.n_scans, 400)
-        for k in range(n):
+        j = 0
+        for k in range(min(rl.n_scans, 400)):
+            t_scan = float(rl.scan_t_s[k])
+            # The odometry task's pose history, filled up to just past the scan (untimed).
+            while j < rl.odom_t_s.shape[0] and rl.odom_t_s[j] <= t_scan + 0.1:
+                x, y, th = (float(v) for v in rl.true_pose[j])
+                hist.append(float(rl.odom_t_s[j]), (x, y, th))
+                j += 1
             t0 = time.perf_counter()
-            pose = hist.at(float(rl.scan_t_s[k]), 0.1)
+            pose = hist.at(t_scan, 0.1)
             t1 = time.perf_counter()
             if pose is None:
                 continue
