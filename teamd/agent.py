@@ -35,7 +35,7 @@ from teamd.grid import GridConfig, OccupancyGrid
 from teamd.io.base import Lidar, MotorBase, RangingRadio, Scan
 from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, trilaterate
 from teamd.mesh import Mesh, Overflow, Query
-from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule
+from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
 from teamd.teaminit import RangeMatrix, heading_and_handedness
 from teamd.wire import (
     DropCounter,
@@ -116,15 +116,16 @@ class NeighbourTable:
         exclude: int,
         max_age_s: float,
         mirrored: bool = False,
+        include_moving: bool = False,
     ) -> list[Neighbour]:
-        """Neighbours usable as instantaneous anchors: alive, placed, standing still, recently
-        heard; in the caller's handedness."""
+        """Neighbours usable as instantaneous anchors: alive, placed, standing still (unless
+        ``include_moving``), recently heard; in the caller's handedness."""
         return [
             n.in_frame(mirrored)
             for rid, n in sorted(self._by_id.items())
             if rid != exclude
             and rid in alive
-            and not n.moving
+            and (include_moving or not n.moving)
             and now_s - n.received_s <= max_age_s
             and n.cov_xy[0] + n.cov_xy[3] <= _MAX_ANCHOR_VAR_M2
         ]
@@ -259,6 +260,7 @@ class Agent:
             mode=config.mode,
             limits=limits,
         )
+        self._timer = TdmaTimer(lambda: self.schedule, clock, self.id)
         # Initialisation always takes turns, even in concurrent mode: anchors must stand still.
         self._init_schedule = TdmaSchedule(
             sorted(members), window_s=config.window_s, buffer_s=config.buffer_s, limits=limits
@@ -364,6 +366,7 @@ class Agent:
     def _reform(self) -> None:
         members = sorted(self.alive | ({self.id}))
         self.schedule = self.schedule.reform(members, self.clock.now())
+        self._timer.notify_schedule_changed()
         self.counters.schedule_reforms += 1
         log.info("robot %d: schedule re-formed over %s", self.id, members)
 
@@ -604,19 +607,14 @@ class Agent:
             await self._init_heading()
         self.ready = True
         while True:
-            sched = self.schedule
-            now = self.clock.now()
-            start_s, end_s = sched.next_window(self.id, now)
-            if start_s > now:
-                await self.clock.sleep_until(start_s)
-            if self.schedule is not sched:
-                continue  # re-formed while waiting: take the new slot
-            buffer_s = end_s - self.config.buffer_s
+            # The timer re-reads the schedule when membership re-forms it, so a slot handed
+            # over from a robot that just died is taken at once, not a window later.
+            slot = await self._timer.wait_window()
             self._window += 1
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._drive(buffer_s), name=f"r{self.id}-drive")
-                tg.create_task(self._range_until(end_s), name=f"r{self.id}-ranging")
-            await self.clock.sleep_until(end_s)
+                tg.create_task(self._drive(slot.buffer_start_s), name=f"r{self.id}-drive")
+                tg.create_task(self._range_until(slot.end_s), name=f"r{self.id}-ranging")
+            await self.clock.sleep_until(slot.end_s)
 
     def _target_heading(self) -> float:
         wps = self.config.waypoints
@@ -693,8 +691,15 @@ class Agent:
                 self._apply_ranges(obs)
 
     def _choose_anchors(self) -> list[Neighbour]:
+        # In concurrent mode (the paper's simulation setting) everyone drives and ranges at
+        # once, so anchors are the neighbours' latest published coordinates, moving or not.
         cands = self.neighbours.anchors(
-            self.clock.now(), self.alive, self.id, self.config.anchor_max_age_s, self.mirrored
+            self.clock.now(),
+            self.alive,
+            self.id,
+            self.config.anchor_max_age_s,
+            self.mirrored,
+            include_moving=self.config.mode == "concurrent",
         )
         if len(cands) <= 3:
             return cands

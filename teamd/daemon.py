@@ -15,7 +15,7 @@ from pathlib import Path
 
 from teamd.agent import Agent, AgentDevices
 from teamd.config import AgentConfig, HardwareDevices, SinkConfig
-from teamd.errors import ConfigError
+from teamd.errors import ConfigError, MeshError
 from teamd.grid import GridConfig, MergedGrid, OccupancyGrid
 from teamd.io.base import Lidar
 from teamd.mesh import Mesh, MeshSettings, Overflow
@@ -84,22 +84,33 @@ async def run_sink_daemon(cfg: SinkConfig, *, clock: Clock | None = None) -> int
 
 
 async def show_status(connect: list[str], team: str, timeout_s: float) -> int:
-    """Print the sink's latest status and the robots' poses heard within ``timeout_s``."""
+    """Print the sink's latest status as JSON; wait up to ``timeout_s`` for a node and a status."""
     keys = Keys(team)
     settings = MeshSettings(mode="client", listen=[], connect=connect)
-    async with Mesh(settings) as mesh:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        try:
+            mesh = await Mesh(settings).__aenter__()
+            break
+        except MeshError:
+            if loop.time() >= deadline:
+                raise
+            await asyncio.sleep(0.25)  # the node is not up yet: poll until the deadline
+    try:
         sub = mesh.subscribe(keys.sink_status(), maxsize=4, overflow=Overflow.LATEST_PER_KEY)
         async with sub:
             try:
-                async with asyncio.timeout(timeout_s):
+                async with asyncio.timeout(max(0.1, deadline - loop.time())):
                     async for sample in sub:
-                        status = json.loads(sample.payload)
-                        print(json.dumps(status, indent=2))
+                        print(json.dumps(json.loads(sample.payload), indent=2))
                         return 0
             except TimeoutError:
-                print(f"no sink status on {keys.sink_status()} within {timeout_s} s")
-                return 1
-    return 1
+                pass
+        print(f"no sink status on {keys.sink_status()} within {timeout_s} s")
+        return 1
+    finally:
+        await mesh.__aexit__(None, None, None)
 
 
 def export_map(src: Path, dst: Path) -> None:

@@ -1,0 +1,157 @@
+"""The agent's pure parts: team initialisation, the neighbour table and the pose history."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from teamd.agent import NeighbourTable, PoseHistory
+from teamd.errors import GeometryError
+from teamd.teaminit import RangeMatrix, heading_and_handedness
+from teamd.wire import PoseMsg
+
+coords = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+def _pose(robot: int, x: float, y: float, t: float = 1.0, **kw: object) -> PoseMsg:
+    cov = [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]
+    return PoseMsg(
+        robot=robot, t=t, seq=1, x=x, y=y, theta=0.0, cov=cov, source="fix", n_anchors=3, **kw
+    )
+
+
+def _dist(p: np.ndarray, q: np.ndarray) -> float:
+    return float(np.hypot(*(p - q)))
+
+
+@given(st.lists(st.tuples(coords, coords), min_size=4, max_size=7, unique=True))
+def test_range_matrix_frame_is_congruent_to_truth(pts: list[tuple[float, float]]) -> None:
+    P = np.array(pts)
+    # well-posed only when robots 0, 1, 2 are spread out and every robot is distinct
+    d = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(len(P)) * 1e3
+    if d.min() < 0.5:
+        return
+    a, b, c = P[0], P[1], P[2]
+    if abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])) < 1.0:
+        return
+    ids = [10 + 3 * i for i in range(len(P))]
+    m = RangeMatrix(ids)
+    for i, ri in enumerate(ids):
+        for j, rj in enumerate(ids):
+            if i != j:
+                assert m.add(ri, rj, _dist(P[i], P[j]))
+    assert m.complete()
+    frame = m.frame()
+    F = np.array([frame[r] for r in ids])
+    # exact ranges: the frame reproduces every pairwise distance
+    for i in range(len(P)):
+        for j in range(len(P)):
+            assert abs(_dist(F[i], F[j]) - _dist(P[i], P[j])) < 1e-4
+    # paper §III-A: robot 0 at the origin, robot 1 on +y, robot 2 at x > 0
+    assert np.allclose(F[0], 0.0, atol=1e-9)
+    assert abs(F[1][0]) < 1e-9
+    assert F[1][1] > 0
+    assert F[2][0] > 0
+
+
+def test_range_matrix_ignores_bad_entries() -> None:
+    m = RangeMatrix([0, 1, 2])
+    assert not m.add(0, 7, 1.0)  # unknown robot
+    assert not m.add(0, 0, 1.0)
+    assert not m.add(0, 1, float("nan"))
+    assert not m.add(0, 1, -2.0)
+    assert m.add(0, 1, 2.0)
+    assert m.measured_pairs() == 1
+    assert not m.complete()
+    with pytest.raises(GeometryError):
+        RangeMatrix([1, 1])
+
+
+def test_range_matrix_averages_both_directions() -> None:
+    m = RangeMatrix([0, 1, 2])
+    m.add(0, 1, 2.0)
+    m.add(1, 0, 2.2)
+    m.add(0, 2, 1.0)
+    m.add(1, 2, 1.5)
+    assert m.complete()
+    assert m.frame()[1] == pytest.approx((0.0, 2.1), abs=0.05)
+
+
+@given(
+    st.floats(-math.pi, math.pi),
+    st.floats(0.5, 2.5),
+    st.tuples(coords, coords),
+    st.booleans(),
+)
+def test_l_move_gives_heading_and_handedness(
+    heading: float, turn: float, start: tuple[float, float], mirror: bool
+) -> None:
+    p0 = np.array(start)
+    p1 = p0 + 0.3 * np.array([math.cos(heading), math.sin(heading)])
+    h2 = heading + turn
+    p2 = p1 + 0.3 * np.array([math.cos(h2), math.sin(h2)])
+    pts = [p0, p1, p2]
+    if mirror:  # the frame seen is the reflection of the odometry's
+        pts = [np.array([-p[0], p[1]]) for p in pts]
+    got, mirrored = heading_and_handedness(pts[0], pts[1], pts[2], turn)
+    assert mirrored == mirror
+    # in the frame after reflection (if any), the final heading is the true one
+    err = math.atan2(math.sin(got - h2), math.cos(got - h2))
+    assert abs(err) < 1e-6
+
+
+def test_l_move_rejects_no_turn() -> None:
+    with pytest.raises(GeometryError, match="left turn"):
+        heading_and_handedness((0, 0), (1, 0), (2, 0), 0.0)
+
+
+def test_neighbour_table_selects_anchors() -> None:
+    t = NeighbourTable()
+    t.update(_pose(1, 1.0, 0.0), received_s=10.0)
+    t.update(_pose(2, 0.0, 1.0, moving=True), received_s=10.0)
+    t.update(_pose(3, 2.0, 2.0), received_s=5.0)  # stale
+    t.update(_pose(4, 3.0, 0.0), received_s=10.0)  # not alive
+    far = _pose(5, 1.0, 1.0).model_copy(update={"cov": [100.0, 0, 0, 0, 100.0, 0, 0, 0, 1.0]})
+    t.update(far, received_s=10.0)  # not placed
+    alive = {0, 1, 2, 3, 5}
+    assert [n.robot_id for n in t.anchors(10.5, alive, 0, 2.0)] == [1]
+    got = t.anchors(10.5, alive, 0, 2.0, include_moving=True)
+    assert [n.robot_id for n in got] == [1, 2]
+
+
+def test_neighbour_table_keeps_newest_and_mirrors() -> None:
+    t = NeighbourTable()
+    t.update(_pose(1, 1.0, 0.5, t=2.0), received_s=1.0)
+    t.update(_pose(1, 9.0, 9.0, t=1.0), received_s=1.1)  # older, arrived late
+    n = t.get(1)
+    assert n is not None
+    assert n.xy == (1.0, 0.5)
+    m = t.anchors(1.2, {1}, 0, 2.0, mirrored=True)[0]
+    assert m.xy == (-1.0, 0.5)
+    assert m.mirrored
+
+
+def test_pose_history_interpolates_within_tolerance() -> None:
+    h = PoseHistory()
+    h.append(0.0, (0.0, 0.0, 0.0))
+    h.append(0.1, (1.0, 2.0, 0.2))
+    got = h.at(0.05, 0.1)
+    assert got is not None
+    assert got == pytest.approx((0.5, 1.0, 0.1))
+    assert h.at(0.35, 0.1) is None  # beyond the 100 ms synchronisation timeout
+    assert h.at(0.18, 0.1) == pytest.approx((1.0, 2.0, 0.2))
+    h.append(0.05, (9.0, 9.0, 9.0))  # out of order: ignored
+    assert h.at(0.1, 0.0) == pytest.approx((1.0, 2.0, 0.2))
+
+
+def test_pose_history_wraps_heading() -> None:
+    h = PoseHistory()
+    h.append(0.0, (0.0, 0.0, math.pi - 0.1))
+    h.append(1.0, (0.0, 0.0, -math.pi + 0.1))
+    got = h.at(0.5, 1.0)
+    assert got is not None
+    assert abs(math.atan2(math.sin(got[2]), math.cos(got[2]))) == pytest.approx(math.pi, abs=1e-9)
