@@ -2,7 +2,9 @@
 
 Each agent and the sink open their own Zenoh session (routers, as on the robots), on free
 loopback ports with multicast scouting off. Devices are the simulator's, behind the same
-interfaces as the hardware drivers; everything runs on one scaled clock.
+interfaces as the hardware drivers. The physics follows a scaled clock; the agents and the sink
+wait on simulated time itself (`teamd.sim.clock.SimClock`), so a slow machine slows the mission
+instead of desynchronising it.
 
 Outputs in ``out_dir``: ``merged.yaml/.pgm/.png``, ``truth.yaml/.pgm``, ``trajectories.csv``,
 ``metrics.json`` and the sensor logs (``logs/``).
@@ -31,6 +33,7 @@ from teamd.config import AgentConfig, SimDevices, SinkConfig
 from teamd.grid import OccupancyGrid, compare_maps
 from teamd.mapio import write_map_server
 from teamd.mesh import Mesh, MeshSettings, free_tcp_port
+from teamd.sim.clock import SimClock
 from teamd.sim.simulation import SimParams, Simulation
 from teamd.sim.world import RobotStart, World, load_world
 from teamd.sink import Sink
@@ -270,7 +273,8 @@ async def mission(s: MissionSettings) -> MissionResult:
             await stack.enter_async_context(Mesh(_mesh_settings(ports[i + 1], [ports[0]])))
             for i in range(len(ids))
         ]
-        clock = ScaledClock(s.speedup)
+        pace = ScaledClock(s.speedup)
+        clock = SimClock(sim, pace)
         sink = Sink(sink_cfg, sink_mesh, clock)
         for i, rid in enumerate(ids):
             st = starts[rid]
@@ -311,7 +315,7 @@ async def mission(s: MissionSettings) -> MissionResult:
 
         try:
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(sim.run(clock), name="simulation")
+                tg.create_task(sim.run(pace), name="simulation")
                 tg.create_task(sink.run(), name="sink")
                 for a in agents:
                     tg.create_task(a.run(), name=f"agent-{a.id}")
