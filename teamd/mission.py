@@ -242,6 +242,24 @@ class _Done(Exception):
     pass
 
 
+async def _step_simulation(sim: Simulation, pace: Clock) -> None:
+    """Step the physics no faster than ``pace``, one step at a time.
+
+    After each step the tasks it woke (agents waiting on simulated time) run before the next
+    step, so a robot never keeps driving on a command its agent has not yet had the chance to
+    change. On a loaded machine the mission then runs slower than ``pace``, never out of step.
+    """
+    dt = sim.params.physics_dt_s
+    while True:
+        await pace.sleep_until(sim.t_s + dt)
+        sim.step()
+        for _ in range(_SETTLE_PASSES):
+            await asyncio.sleep(0)
+
+
+_SETTLE_PASSES = 3
+
+
 async def run_mission(s: MissionSettings) -> int:
     result = await mission(s)
     overall = result.metrics.get("localization", {})
@@ -315,7 +333,7 @@ async def mission(s: MissionSettings) -> MissionResult:
 
         try:
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(sim.run(pace), name="simulation")
+                tg.create_task(_step_simulation(sim, pace), name="simulation")
                 tg.create_task(sink.run(), name="sink")
                 for a in agents:
                     tg.create_task(a.run(), name=f"agent-{a.id}")
