@@ -32,7 +32,7 @@ from teamd.config import AgentConfig
 from teamd.drive import DriveParams, drive_command
 from teamd.errors import DeviceError, GeometryError, TeamdError, WireError
 from teamd.grid import GridConfig, OccupancyGrid
-from teamd.io.base import Lidar, MotorBase, RangingRadio, Scan
+from teamd.io.base import Lidar, MotorBase, Odometry, RangingRadio, Scan
 from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, trilaterate
 from teamd.mesh import Mesh, Overflow, Query
 from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
@@ -309,10 +309,7 @@ class Agent:
                 tg.create_task(self._map_queryable(), name=f"r{self.id}-map-queryable")
         finally:
             token.undeclare()
-            try:
-                await self.devices.base.stop()
-            except (DeviceError, TimeoutError) as exc:
-                log.warning("robot %d: could not stop the base on exit: %s", self.id, exc)
+            await self._safe_stop()
 
     # -- radio receive (Algorithm 1 line 3) ---------------------------------------------------
     async def _radio_receive(self) -> None:
@@ -510,13 +507,17 @@ class Agent:
                           end_s: float) -> float:  # fmt: skip
         """Drive until odometry shows ``dist_m`` or ``turn_rad``; returns the odometry turn."""
         base = self.devices.base
-        o0 = await base.read_odometry(timeout_s=None)
+        o0 = await self._odometry_now()
         turned = 0.0
         try:
             while self.clock.now() < end_s:
-                await base.set_velocity(v_mps, w_radps)
+                try:
+                    await base.set_velocity(v_mps, w_radps)
+                except (DeviceError, TimeoutError) as exc:
+                    self.counters.device_errors += 1
+                    log.debug("robot %d init move: %s", self.id, exc)
                 await self.clock.sleep(0.05)
-                o = await base.read_odometry(timeout_s=None)
+                o = await self._odometry_now()
                 turned = math.atan2(math.sin(o.theta_rad - o0.theta_rad),
                                     math.cos(o.theta_rad - o0.theta_rad))  # fmt: skip
                 if dist_m > 0 and math.hypot(o.x_m - o0.x_m, o.y_m - o0.y_m) >= dist_m:
@@ -524,7 +525,7 @@ class Agent:
                 if turn_rad > 0 and abs(turned) >= turn_rad:
                     break
         finally:
-            await base.stop()
+            await self._safe_stop()
         return turned
 
     async def _init_move(
@@ -646,10 +647,28 @@ class Agent:
                     log.debug("robot %d drive: %s", self.id, exc)
                 await self.clock.sleep(min(0.1, max(0.0, until_s - self.clock.now())))
         finally:
+            await self._safe_stop()
+            self.moving = False
+
+    async def _odometry_now(self) -> Odometry:
+        """The base's odometry, waiting out transient device errors."""
+        while True:
             try:
-                await base.stop()
-            finally:
-                self.moving = False
+                return await self.devices.base.read_odometry(timeout_s=None)
+            except (DeviceError, TimeoutError) as exc:
+                self.counters.device_errors += 1
+                log.debug("robot %d odometry: %s", self.id, exc)
+                await self.clock.sleep(0.05)
+
+    async def _safe_stop(self) -> None:
+        """Command zero velocity; a device that does not answer is retried, never fatal."""
+        for attempt in range(3):
+            try:
+                await self.devices.base.stop()
+                return
+            except (DeviceError, TimeoutError) as exc:
+                self.counters.device_errors += 1
+                log.warning("robot %d: stop failed (attempt %d): %s", self.id, attempt + 1, exc)
 
     async def _range_until(self, end_s: float) -> None:
         """Range to the standing robots and trilaterate, round after round, until the window ends.

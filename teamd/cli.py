@@ -164,6 +164,55 @@ def status(
     raise typer.Exit(_run(show_status(connect, team, timeout)))
 
 
+@app.command(name="eval")
+def eval_(
+    quick: Annotated[
+        bool, typer.Option(help="CI subset: corridor, 4 simulated min, < 3 min.")
+    ] = False,
+    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
+    docs: Annotated[bool, typer.Option(help="Copy RESULTS.md and figures to docs/.")] = False,
+    speedup: Annotated[float, typer.Option(help="Simulated s per real s (0: default).")] = 0.0,
+    no_slam: Annotated[bool, typer.Option("--no-slam", help="Skip the MRPT rows.")] = False,
+    verbose: Verbose = 0,
+) -> None:
+    """Run the paper's experiment matrix against MRPT's rbpf-slam and write RESULTS.md."""
+    import shlex
+
+    from teamd.eval.harness import EvalSettings, publish, run
+
+    _setup_logging(verbose)
+    extra: dict[str, Any] = {"command": "teamd " + shlex.join(sys.argv[1:]), "slam": not no_slam}
+    if speedup > 0:
+        extra["speedup"] = speedup
+    s = (
+        EvalSettings.quick_subset(out or Path("teamd-eval-quick"), **extra)
+        if quick
+        else EvalSettings(out_dir=out or Path("teamd-eval"), **extra)
+    )
+    try:
+        md = run(s)
+        if docs:
+            md = publish(md, Path("docs"))
+    except TeamdError as exc:
+        typer.echo(f"teamd eval: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(str(md))
+
+
+@app.command(
+    "sim-server",
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+)
+def sim_server(ctx: typer.Context) -> None:
+    """Serve a simulated world's devices as ptys for separate `teamd agent` processes.
+
+    Options are teamd.sim.server's: --world, --robots, --seed, --speedup, --link-dir, ...
+    """
+    from teamd.sim.server import main as server_main
+
+    raise typer.Exit(server_main(list(ctx.args)))
+
+
 @map_app.command("export")
 def map_export(
     src: Annotated[Path, typer.Argument(help="A map: .yaml (map_server) or a sink state dir.")],

@@ -26,6 +26,7 @@ from teamd.mesh import MeshSettings
 
 __all__ = [
     "AgentConfig",
+    "ClockSettings",
     "HardwareDevices",
     "SimDevices",
     "SinkConfig",
@@ -54,6 +55,15 @@ class SimDevices(_Strict):
     kind: Literal["sim"] = "sim"
     world: str = "lavatube"
     seed: int = 0
+
+
+class ClockSettings(_Strict):
+    """Team time: real (robots), or scaled (processes serving one simulated world on a host)."""
+
+    kind: Literal["real", "scaled"] = "real"
+    speedup: Annotated[float, Field(gt=0)] = 1.0
+    start_mono: float | None = None  # time.monotonic() at team time 0 (the sim server's t0_mono)
+    epoch_unix_s: float | None = None  # RealClock epoch; None: team time is Unix time
 
 
 class AgentConfig(_Strict):
@@ -87,6 +97,7 @@ class AgentConfig(_Strict):
     team_members: tuple[int, ...] = ()
     grid_resolution_m: Annotated[float, Field(gt=0)] = 0.05
     state_dir: Path | None = None
+    clock: ClockSettings = Field(default_factory=ClockSettings)
     mesh: MeshSettings = Field(default_factory=MeshSettings)
     devices: HardwareDevices | SimDevices = Field(
         default_factory=HardwareDevices, discriminator="kind"
@@ -136,6 +147,7 @@ class SinkConfig(_Strict):
     write_period_s: Annotated[float, Field(gt=0)] = 5.0
     status_period_s: Annotated[float, Field(gt=0)] = 1.0
     grid_resolution_m: Annotated[float, Field(gt=0)] = 0.05
+    clock: ClockSettings = Field(default_factory=ClockSettings)
     mesh: MeshSettings = Field(default_factory=MeshSettings)
 
 

@@ -10,18 +10,19 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 from contextlib import AsyncExitStack
 from pathlib import Path
 
 from teamd.agent import Agent, AgentDevices
-from teamd.config import AgentConfig, HardwareDevices, SinkConfig
+from teamd.config import AgentConfig, ClockSettings, HardwareDevices, SinkConfig
 from teamd.errors import ConfigError, MeshError
 from teamd.grid import GridConfig, MergedGrid, OccupancyGrid
 from teamd.io.base import Lidar
 from teamd.mesh import Mesh, MeshSettings, Overflow
 from teamd.sdnotify import Notifier
 from teamd.sink import Sink, TileStore
-from teamd.tdma_clock import Clock, RealClock
+from teamd.tdma_clock import Clock, RealClock, ScaledClock
 from teamd.wire import Keys
 
 log = logging.getLogger(__name__)
@@ -29,24 +30,43 @@ log = logging.getLogger(__name__)
 __all__ = ["export_map", "run_agent_daemon", "run_sink_daemon", "show_status"]
 
 
+def make_clock(c: ClockSettings) -> Clock:
+    if c.kind == "real":
+        return RealClock(c.epoch_unix_s)
+    start = 0.0 if c.start_mono is None else (time.monotonic() - c.start_mono) * c.speedup
+    return ScaledClock(c.speedup, start_s=start)
+
+
 async def open_hardware(stack: AsyncExitStack, dev: HardwareDevices, clock: Clock) -> AgentDevices:
     from teamd.io.lds import LDS01, LDS02
-    from teamd.io.opencr import OpenCR
-    from teamd.io.pozyx import Pozyx
+    from teamd.io.opencr import OpenCR, OpenCRSettings
+    from teamd.io.pozyx import Pozyx, PozyxSettings
+
+    # Data polls run at simulated-time rates on a scaled clock; heartbeats and reply timeouts
+    # stay in real time (they guard the USB link). With speedup 1 these are the defaults.
+    k = clock.speedup
 
     lidar: Lidar
     if dev.lidar_model == "lds01":
         lidar = LDS01(dev.lidar_port, now=clock.now)
     else:
         lidar = LDS02(dev.lidar_port, now=clock.now)
-    radio = await stack.enter_async_context(Pozyx(dev.pozyx_port, now=clock.now))
+    radio = await stack.enter_async_context(
+        Pozyx(dev.pozyx_port, PozyxSettings(poll_interval_s=0.002 / k), now=clock.now)
+    )
     lidar = await stack.enter_async_context(lidar)
-    base = await stack.enter_async_context(OpenCR(dev.opencr_port, now=clock.now))
+    base = await stack.enter_async_context(
+        OpenCR(
+            dev.opencr_port,
+            OpenCRSettings(poll_period_s=0.05 / k, max_sample_age_s=0.1 / k),
+            now=clock.now,
+        )
+    )
     return AgentDevices(radio, lidar, base)
 
 
 async def run_agent_daemon(cfg: AgentConfig, *, clock: Clock | None = None) -> int:
-    clock = clock or RealClock()
+    clock = clock or make_clock(cfg.clock)
     notifier = Notifier()
     if not isinstance(cfg.devices, HardwareDevices):
         raise ConfigError(
@@ -68,7 +88,7 @@ async def run_agent_daemon(cfg: AgentConfig, *, clock: Clock | None = None) -> i
 
 
 async def run_sink_daemon(cfg: SinkConfig, *, clock: Clock | None = None) -> int:
-    clock = clock or RealClock()
+    clock = clock or make_clock(cfg.clock)
     notifier = Notifier()
     async with Mesh(cfg.mesh) as mesh:
         sink = Sink(cfg, mesh, clock)

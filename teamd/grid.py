@@ -49,7 +49,7 @@ from types import MappingProxyType
 import numpy as np
 import numpy.typing as npt
 
-from teamd import mapio, png
+from teamd import fastcore, mapio, png
 from teamd.errors import ConfigError, GeometryError, WireError
 
 __all__ = [
@@ -314,6 +314,9 @@ def trace_scan(
     gx, gy = x_m / resolution_m, y_m / resolution_m
     ci0, cj0 = math.floor(gx), math.floor(gy)
     u0, v0 = gx - ci0, gy - cj0  # start within its cell, in [0, 1)
+    fast = fastcore.trace_cells(u0, v0, du, dv, hit_used)  # the same cells, in C
+    if fast is not None:
+        return ScanCells((ci0 + fast[0], cj0 + fast[1]), fast[2], counts)
     col1 = np.floor(u0 + du).astype(np.int64)
     row1 = np.floor(v0 + dv).astype(np.int64)
 

@@ -1605,16 +1605,33 @@ class RangeBias:
 
 @dataclass(frozen=True, slots=True)
 class OdomNoise:
-    """Odometry increment noise (random-walk growth): translation variance per metre driven
-    along and across the track, heading variance per radian turned and per metre driven."""
+    """Noise of the motion model: wheel odometry plus the yaw-rate sensor.
 
-    along_var_per_m: float = 0.02**2
-    across_var_per_m: float = 0.01**2
-    turn_var_per_rad: float = 0.02**2
-    drift_var_per_m: float = 0.01**2
+    Random-walk terms, growing with what was driven: translation variance per metre along and
+    across the track, heading variance per radian turned and per metre driven. The defaults are
+    the TurtleBot3 wheel model of :mod:`teamd.sim.robot` (wheel-travel variance σ² = 1e-5 m²
+    per metre per wheel, separation 0.16 m): along σ²/2, turn σ²/sep, drift 2σ²/sep².
+
+    Systematic terms, estimated as states by the fusing estimator (``ekf``): ``scale_sigma``
+    the wheel-radius scale error (1σ, relative) and ``gyro_bias_sigma_radps`` the initial yaw
+    rate bias (1σ). ``gyro_noise_radps`` is the yaw-rate white-noise density (rad/s/√Hz), the
+    noise the bias is measured against while the robot stands still; ``bias_walk_radps`` the
+    bias random walk (rad/s/√s); a robot whose wheels did not turn and whose odometry heading
+    moved slower than ``zupt_max_radps`` is standing still.
+    """
+
+    along_var_per_m: float = 5e-6
+    across_var_per_m: float = 1e-6
+    turn_var_per_rad: float = 6.25e-5
+    drift_var_per_m: float = 7.8e-4
+    scale_sigma: float = 0.01
+    gyro_bias_sigma_radps: float = 0.003
+    gyro_noise_radps: float = 2e-4
+    bias_walk_radps: float = 1e-5
+    zupt_max_radps: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("along_var_per_m", "across_var_per_m", "turn_var_per_rad", "drift_var_per_m"):
+        for name in self.__slots__:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"OdomNoise.{name} must be finite and >= 0, got {v}")
@@ -1653,6 +1670,7 @@ def _counters() -> dict[str, int]:
             "resets",
             "heading_corrections",
             "heading_rejected",
+            "zupts",
         ),
         0,
     )
@@ -1665,18 +1683,190 @@ class _HeadingRef:
     odom: tuple[float, float, float]
 
 
+_NX = 5
+"""Fusing state: x_m, y_m, theta_rad, yaw-rate bias b (rad/s), wheel scale error k
+(odometry distance = (1 + k) × true distance)."""
+
+_ITERATIONS = 3
+
+
+class _Fusion:
+    """The fusing estimator's filter: an iterated EKF on (x, y, θ, b, k), optionally with split
+    covariance intersection.
+
+    Motion model (one odometry increment (dx, dy, dθ) in the previous odometry frame, over dt):
+    g = 1/(1 + k); p += g R(θ_mid) (dx, dy); θ += g (dθ − b dt). Standing still (no wheel
+    travel) the increment measures the bias instead (a zero-velocity update): dθ/dt = b + w.
+
+    Ranges (spec §6.2 model, r_i = ‖p − a_i‖ + n_i) are fused with each anchor's covariance
+    C_i (the neighbour's published one) in the range variance. An anchor's estimate came from
+    other robots, and in the end partly from this one: their errors are correlated in ways no
+    single robot can track, and treating them as independent makes every robot overconfident
+    while the whole team drifts. So the covariance is split, P = P_d + P_i, into a part that
+    may be correlated with the anchors (P_d: everything that came from ranges) and a part that
+    is not (P_i: the initial pose, odometry and UWB noise), and each round is fused by split
+    covariance intersection (Julier & Uhlmann 2001; Li & Nashashibi, "Cooperative multi-vehicle
+    localization using split covariance intersection filter", IEEE ITS Magazine 2013):
+    prior P_d/ω + P_i against ranges with variance u_iᵀC_iu_i/(1 − ω) + σ_i², the ω that
+    minimises the position variance taken from a small grid. That is consistent whatever the
+    correlation, but it discards information: in the leapfrog benchmark it lowered the NEES by
+    ~30x and raised the error ~2x, so it is an option (``intersect=True``); the default adds
+    u_iᵀC_iu_i to each range's variance and treats the anchors as independent.
+    """
+
+    def __init__(self, noise: OdomNoise, intersect: bool = False) -> None:
+        self.noise = noise
+        self.intersect = intersect
+        self.x = np.zeros(_NX)
+        self.P = np.zeros((_NX, _NX))
+        self.P[3, 3] = noise.gyro_bias_sigma_radps**2
+        self.P[4, 4] = noise.scale_sigma**2
+        self.Pi = self.P.copy()
+
+    def set_pose(self, x3: FloatArray, P3: FloatArray, independent: bool = True) -> None:
+        """New pose and covariance; the bias and scale estimates are kept, uncorrelated."""
+        self.x[:3] = x3
+        for M in (self.P, self.Pi):
+            M[:3, 3:] = 0.0
+            M[3:, :3] = 0.0
+        self.P[:3, :3] = P3
+        self.Pi[:3, :3] = P3 if independent else 0.0
+        self.Pi[3:, 3:] = np.minimum(self.Pi[3:, 3:], self.P[3:, 3:])
+
+    def predict(self, dxr: float, dyr: float, dth: float, dt: float) -> bool:
+        """One odometry increment; True when it was a zero-velocity (bias) update."""
+        n = self.noise
+        x, P = self.x, self.P
+        dist = math.hypot(dxr, dyr)
+        walk = n.bias_walk_radps**2 * dt
+        if dist < 1e-9 and dt > 0.0 and abs(dth) <= n.zupt_max_radps * dt:
+            P[3, 3] += walk
+            self.Pi[3, 3] += walk
+            r_var = max(n.gyro_noise_radps, 1e-9) ** 2 / dt
+            s = P[3, 3] + r_var
+            k = P[:, 3] / s
+            x += k * (dth / dt - x[3])
+            x[2] = _wrap(float(x[2]))
+            self.P = P - np.outer(k, P[3])
+            # Joseph form on the independent part: (I − k e₃ᵀ) P_i (I − k e₃ᵀ)ᵀ + k r kᵀ
+            J = np.eye(_NX)
+            J[:, 3] -= k
+            self.Pi = J @ self.Pi @ J.T + r_var * np.outer(k, k)
+            return True
+        b, kk = float(x[3]), float(x[4])
+        g = 1.0 / (1.0 + kk)
+        dtt = dth - b * dt
+        th_mid = float(x[2]) + 0.5 * g * dtt
+        c, s_ = math.cos(th_mid), math.sin(th_mid)
+        tx, ty = c * dxr - s_ * dyr, s_ * dxr + c * dyr  # odometry displacement, team frame
+        x[0] += g * tx
+        x[1] += g * ty
+        x[2] = _wrap(float(x[2]) + g * dtt)
+        F = np.eye(_NX)
+        F[0, 2], F[1, 2] = -g * ty, g * tx
+        F[0, 4], F[1, 4] = -g * g * tx, -g * g * ty
+        F[2, 3], F[2, 4] = -g * dt, -g * g * dtt
+        along = n.along_var_per_m * dist
+        across = n.across_var_per_m * dist
+        head = n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist + n.gyro_noise_radps**2 * dt
+        cc, ss, cs = c * c, s_ * s_, c * s_
+        out = []
+        for M in (P, self.Pi):
+            M = F @ M @ F.T
+            # (along, across) rotated into the team frame: R diag(along, across) Rᵀ
+            M[0, 0] += along * cc + across * ss
+            M[1, 1] += along * ss + across * cc
+            M[0, 1] += (along - across) * cs
+            M[1, 0] = M[0, 1]
+            M[2, 2] += head
+            M[3, 3] += walk
+            out.append(M)
+        self.P, self.Pi = out
+        return False
+
+    def innovations(
+        self, A: FloatArray, r: FloatArray, s2: FloatArray, Ca: FloatArray
+    ) -> FloatArray:
+        """Normalised innovation squared of each range at the prediction (χ²(1) if LOS)."""
+        U, dist = _units(self.x, A)
+        s_ii = (
+            np.einsum("ki,ij,kj->k", U, self.P[:2, :2], U)
+            + np.einsum("ki,kij,kj->k", U, Ca, U)
+            + s2
+        )
+        return cast(FloatArray, (r - dist) ** 2 / s_ii)
+
+    def update(self, A: FloatArray, r: FloatArray, s2: FloatArray, Ca: FloatArray) -> bool:
+        """Fuse ranges r (m,) to anchors A (m, 2) with noise variances s2 (m,) and anchor
+        covariances Ca (m, 2, 2); False (state untouched) if the result is not finite."""
+        x0 = self.x.copy()
+        Pd = self.P - self.Pi
+        U, _ = _units(x0, A)
+        ca = np.einsum("ki,kij,kj->k", U, Ca, U)  # anchor variance along each range
+        # ω: position-variance trace of the one-step update, over a grid (the cost is convex)
+        best_w, best_tr = 1.0, math.inf
+        for w in _OMEGAS if self.intersect else ():
+            Pw = Pd[:2, :2] / w + self.Pi[:2, :2]
+            info = np.linalg.inv(Pw) + (U.T / (ca / (1.0 - w) + s2)) @ U
+            tr = float(np.trace(np.linalg.inv(info)))
+            if tr < best_tr:
+                best_w, best_tr = w, tr
+        w = best_w
+        Pp = Pd / w + self.Pi
+        Rv = ca / (1.0 - w) + s2 if self.intersect else ca + s2
+        m = r.shape[0]
+        Hx = np.zeros((m, _NX))
+        K = np.zeros((_NX, m))
+        x = x0.copy()
+        for _ in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
+            U, dist = _units(x, A)
+            Hx[:, :2] = U
+            PH = Pp @ Hx.T
+            S = Hx @ PH
+            S[np.diag_indices(m)] += Rv
+            K = cast(FloatArray, np.linalg.solve(S, PH.T).T)
+            x_new = x0 + K @ (r - dist - Hx @ (x0 - x))
+            done = float(np.hypot(*(x_new[:2] - x[:2]))) < 1e-6
+            x = x_new
+            if done:
+                break
+        IKH = np.eye(_NX) - K @ Hx
+        P = IKH @ Pp @ IKH.T + (K * Rv) @ K.T  # Joseph form keeps P symmetric PSD
+        Pi = IKH @ self.Pi @ IKH.T + (K * s2) @ K.T
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+            return False
+        self.x, self.P, self.Pi = x, 0.5 * (P + P.T), 0.5 * (Pi + Pi.T)
+        self.x[2] = _wrap(float(x[2]))
+        return True
+
+
+_OMEGAS = (0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
+
+
+def _units(x: FloatArray, A: FloatArray) -> tuple[FloatArray, FloatArray]:
+    D = x[:2] - A
+    dist = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
+    return D / dist[:, None], dist
+
+
 class Localizer:
     """Pose of one robot: odometry dead-reckoning fused with range fixes (paper §III-B).
 
     ``estimator``: ``paper`` the centroid trilateration of the 3 nearest anchors each update,
     odometry in between (the paper's reference); ``fix`` the same with ``method`` fixes (``wls``
-    or ``robust``) from all anchors; ``ekf`` an iterated EKF on (x, y, θ) that fuses odometry
-    increments with the raw ranges (the paper's future work: a belief over the location), with
-    χ² gating of NLOS ranges and a reset to a robust fix when the prediction is lost.
+    or ``robust``) from all anchors; ``ekf`` (default) the fusing estimator: an iterated
+    EKF (:class:`_Fusion`) on (x, y, θ, gyro bias, wheel scale) that takes
+    the odometry increments with their covariance as the motion model, the raw ranges as
+    measurements with each anchor's own covariance propagated into them, estimates the gyro
+    bias whenever the robot stands still, gates NLOS ranges on their innovation (χ²) and resets
+    to a robust fix when the prediction is lost. ``intersect=True`` fuses each round by split
+    covariance intersection instead (consistent under unknown anchor correlation, less
+    accurate). :meth:`mark_stop` gives the bias- and scale-corrected motion since the last stop
+    with its covariance, for ``RangesMsg`` and :mod:`teamd.smoother`.
 
     Heading: ranges give position only. ``paper``/``fix`` correct θ from the direction between
     successive fixes taken while driving (``moving=True``) against the odometry chord; in the
-    EKF θ is observable through the motion model's cross-covariance.
+    EKF θ, the bias and the scale are observable through the motion model's cross-covariance.
     """
 
     def __init__(
@@ -1694,6 +1884,7 @@ class Localizer:
         max_odom_step_m: float = 1.0,
         gate_chi2: float = 10.83,
         ekf_partial: bool = True,
+        intersect: bool = False,
     ) -> None:
         if estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")
@@ -1716,7 +1907,12 @@ class Localizer:
         self.ekf_partial = ekf_partial
         self.counters: dict[str, int] = _counters()
         self._odom: tuple[float, float, float] | None = None
+        self._odom_t: float | None = None
+        # dead-reckoned motion since the last stop, in that stop's frame (the smoother's edge)
+        self._rel = np.zeros(3)
+        self._rel_P = np.zeros((3, 3))
         self._href: _HeadingRef | None = None
+        self._fusion = _Fusion(self.odom_noise, intersect) if estimator == "ekf" else None
         self._x = np.zeros(3)
         self._P = np.zeros((3, 3))
         self._pose: PoseEstimate
@@ -1728,6 +1924,16 @@ class Localizer:
     @property
     def pose(self) -> PoseEstimate:
         return self._pose
+
+    @property
+    def gyro_bias_radps(self) -> float:
+        """The estimated yaw-rate bias (``ekf``; 0 for the other estimators)."""
+        return 0.0 if self._fusion is None else float(self._fusion.x[3])
+
+    @property
+    def wheel_scale_error(self) -> float:
+        """The estimated wheel scale error k, odometry = (1 + k) × truth (``ekf``; else 0)."""
+        return 0.0 if self._fusion is None else float(self._fusion.x[4])
 
     def reset(
         self,
@@ -1751,10 +1957,15 @@ class Localizer:
         self._x = x.copy()
         self._x[2] = _wrap(float(x[2]))
         self._P = 0.5 * (P + P.T)
+        if self._fusion is not None:
+            self._fusion.set_pose(self._x, self._P)
         self._href = None
         self._publish(source, float(stamp_s), 0)
 
     def _publish(self, source: PoseSource, stamp_s: float, n_anchors: int) -> PoseEstimate:
+        if self._fusion is not None:
+            self._x = self._fusion.x[:3].copy()
+            self._P = self._fusion.P[:3, :3].copy()
         cov = self._P.copy()
         cov.flags.writeable = False
         self._pose = PoseEstimate(
@@ -1767,19 +1978,20 @@ class Localizer:
     def predict(self, odom: tuple[float, float, float], stamp_s: float) -> PoseEstimate:
         """Apply the odometry increment since the previous call (the first call latches)."""
         o = tuple(float(v) for v in odom)
-        if len(o) != 3 or not all(math.isfinite(v) for v in o):
+        if len(o) != 3 or not all(math.isfinite(v) for v in o) or not math.isfinite(stamp_s):
             self.counters["odom_rejected"] += 1
             return self._pose
         o3 = (o[0], o[1], o[2])
-        prev = self._odom
-        self._odom = o3
-        if prev is None:
+        prev, prev_t = self._odom, self._odom_t
+        self._odom, self._odom_t = o3, float(stamp_s)
+        if prev is None or prev_t is None:
             return self._pose
         c, s = math.cos(prev[2]), math.sin(prev[2])
         ddx, ddy = o3[0] - prev[0], o3[1] - prev[1]
         dxr = c * ddx + s * ddy
         dyr = -s * ddx + c * ddy
         dth = _wrap(o3[2] - prev[2])
+        dt = max(float(stamp_s) - prev_t, 0.0)
         dist = math.hypot(dxr, dyr)
         if dist > self.max_odom_step_m:
             self.counters["odom_jumps"] += 1  # wheel odometry reset or glitch: relatch
@@ -1788,6 +2000,12 @@ class Localizer:
                 self._href = None
             return self._pose
         self.counters["predictions"] += 1
+        self._accumulate(dxr, dyr, dth, dt, dist)
+        if self._fusion is not None:
+            if self._fusion.predict(dxr, dyr, dth, dt):
+                self.counters["zupts"] += 1
+                return self._publish(self._pose.source, float(stamp_s), self._pose.n_anchors)
+            return self._publish("odometry", float(stamp_s), 0)
         if dist == 0.0 and dth == 0.0:
             return self._publish(self._pose.source, float(stamp_s), self._pose.n_anchors)
         th = float(self._x[2])
@@ -1811,6 +2029,48 @@ class Localizer:
         self._P = 0.5 * (P + P.T)
         return self._publish("odometry", float(stamp_s), 0)
 
+    def _accumulate(self, dxr: float, dyr: float, dth: float, dt: float, dist: float) -> None:
+        """Compose one increment into the motion since the last stop, corrected by the
+        estimated gyro bias and wheel scale, and grow its covariance (same noise model)."""
+        n = self.odom_noise
+        g = 1.0 / (1.0 + self.wheel_scale_error)
+        dtt = (dth - self.gyro_bias_radps * dt) * g
+        if dist == 0.0 and abs(dth) <= n.zupt_max_radps * dt:
+            dtt = 0.0  # standing still: the odometry heading moved by the bias alone
+        th = float(self._rel[2])
+        c, s_ = math.cos(th), math.sin(th)
+        tx, ty = g * (c * dxr - s_ * dyr), g * (s_ * dxr + c * dyr)
+        self._rel[0] += tx
+        self._rel[1] += ty
+        self._rel[2] = _wrap(th + dtt)
+        if dist == 0.0 and dtt == 0.0:
+            return
+        F = np.array([[1.0, 0.0, -ty], [0.0, 1.0, tx], [0.0, 0.0, 1.0]])
+        cc, ss, cs = c * c, s_ * s_, c * s_
+        along = n.along_var_per_m * dist + (n.scale_sigma * dist) ** 2
+        across = n.across_var_per_m * dist
+        P = F @ self._rel_P @ F.T
+        P[0, 0] += along * cc + across * ss
+        P[1, 1] += along * ss + across * cc
+        P[0, 1] += (along - across) * cs
+        P[1, 0] = P[0, 1]
+        P[2, 2] += n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist
+        self._rel_P = P
+
+    def mark_stop(self) -> tuple[tuple[float, float, float], FloatArray]:
+        """The dead-reckoned motion (dx_m, dy_m, dtheta_rad) since the previous call, in the
+        frame of the pose at that call, and its (3, 3) covariance; starts the next one.
+
+        What a robot puts in ``RangesMsg.odom_increment``/``odom_cov`` at a stop. The gyro bias
+        and wheel scale estimated by ``ekf`` are taken out; their remaining uncertainty is in
+        the noise model (``scale_sigma``).
+        """
+        inc = (float(self._rel[0]), float(self._rel[1]), float(self._rel[2]))
+        cov = 0.5 * (self._rel_P + self._rel_P.T)
+        self._rel = np.zeros(3)
+        self._rel_P = np.zeros((3, 3))
+        return inc, cov
+
     # -- ranges --------------------------------------------------------------------------------
 
     def update_ranges(
@@ -1825,8 +2085,9 @@ class Localizer:
         """Fuse one round of ranges to anchors at ``anchors_xy`` (k, 2) m, team frame.
 
         Rows with a NaN/inf/negative range, a non-finite anchor, sigma or anchor covariance are
-        dropped and counted (``rejected_ranges``). ``anchor_cov`` (k, 2, 2) adds the anchors'
-        own position uncertainty along each range direction to that range's variance.
+        dropped and counted (``rejected_ranges``). ``anchor_cov`` (k, 2, 2) is each anchor's own
+        position covariance: ``paper``/``fix`` add it along each range direction to that
+        range's variance; ``ekf`` also keeps its cross-covariance with this robot's state.
         """
         A = np.asarray(anchors_xy, dtype=np.float64)
         r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
@@ -1858,14 +2119,15 @@ class Localizer:
         self.counters["updates"] += 1
         self.counters["rejected_ranges"] += int(k - ok.sum())
         A, r, s = A[ok], r[ok], np.maximum(s[ok], self.min_sigma_m)
+        stamp = float(stamp_s)
+        if self._fusion is not None:
+            Cs = np.zeros((r.shape[0], 2, 2)) if Ca is None else 0.5 * (Ca[ok] + Ca[ok].swapaxes(1, 2))
+            return self._update_ekf(A, r, s * s, Cs, stamp)
         var = s * s
         if Ca is not None:
             u = self._x[:2] - A
             u /= np.maximum(np.linalg.norm(u, axis=1), 1e-9)[:, None]
             var = var + np.einsum("ki,kij,kj->k", u, Ca[ok], u)
-        stamp = float(stamp_s)
-        if self.estimator == "ekf":
-            return self._update_ekf(A, r, var, stamp, moving)
         if r.shape[0] < 3:
             self.counters["fallbacks"] += 1
             return self._publish("odometry", stamp, 0)
@@ -1920,54 +2182,31 @@ class Localizer:
         self.counters["heading_corrections"] += 1
 
     def _update_ekf(
-        self, A: FloatArray, r: FloatArray, var: FloatArray, stamp: float, moving: bool
+        self, A: FloatArray, r: FloatArray, var: FloatArray, Ca: FloatArray, stamp: float
     ) -> PoseEstimate:
+        f = self._fusion
+        assert f is not None
         m = r.shape[0]
         if m == 0 or (m < 3 and not self.ekf_partial):
             self.counters["fallbacks"] += 1
             return self._publish("odometry", stamp, 0)
-        x0, P0 = self._x.copy(), self._P
         # gate each range on its own innovation at the prediction (NLOS ranges are long)
-        D = x0[:2] - A
-        dist = np.maximum(np.linalg.norm(D, axis=1), 1e-9)
-        U = D / dist[:, None]
-        S = np.einsum("ki,ij,kj->k", U, P0[:2, :2], U) + var
-        nis = (r - dist) ** 2 / S
+        nis = f.innovations(A, r, var, Ca)
         keep = nis <= self.gate_chi2
         n_gated = int(m - keep.sum())
         lost = m >= 3 and keep.sum() < max(3, (m + 1) // 2)
-        if lost and self._reset_from_fix(A, r, var, stamp):
+        if lost and self._reset_from_fix(A, r, var + np.einsum("kii->k", Ca) / 2.0, stamp):
             return self._publish("fix", stamp, m)
         self.counters["gated_ranges"] += n_gated
         self.counters["rejected_ranges"] += n_gated
-        A, r, var = A[keep], r[keep], var[keep]
+        A, r, var, Ca = A[keep], r[keep], var[keep], Ca[keep]
         m = r.shape[0]
         if m == 0:
             self.counters["fallbacks"] += 1
             return self._publish("odometry", stamp, 0)
-        x = x0.copy()
-        H = np.zeros((m, 3))
-        K: FloatArray = np.zeros((3, m))
-        Rm = np.diag(var)
-        for _ in range(6):  # iterated EKF: relinearise at the updated mean
-            D = x[:2] - A
-            dist = np.maximum(np.linalg.norm(D, axis=1), 1e-9)
-            H[:, :2] = D / dist[:, None]
-            Sm = H @ P0 @ H.T + Rm
-            K = cast(FloatArray, np.linalg.solve(Sm, H @ P0).T)
-            x_new = x0 + K @ (r - dist - H @ (x0 - x))
-            done = float(np.linalg.norm(x_new[:2] - x[:2])) < 1e-6
-            x = x_new
-            if done:
-                break
-        IKH = np.eye(3) - K @ H
-        P = IKH @ P0 @ IKH.T + K @ Rm @ K.T  # Joseph form keeps P symmetric PSD
-        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+        if not f.update(A, r, var, Ca):
             self.counters["degenerate"] += 1
             return self._publish("odometry", stamp, 0)
-        self._x = x
-        self._x[2] = _wrap(float(x[2]))
-        self._P = 0.5 * (P + P.T)
         if m >= 3:
             self.counters["fixes"] += 1
             return self._publish("fix", stamp, m)
@@ -1989,9 +2228,14 @@ class Localizer:
         if float(dv @ np.linalg.solve(S, dv)) <= 13.8:  # χ²(2) 99.9 %: consistent after all
             return False
         log.info("localizer reset to fix: prediction off by %.2f m", float(np.linalg.norm(dv)))
-        self._x[:2] = fix.xy
-        self._P[:2, :2] = fix.covariance
-        self._P[:2, 2] = self._P[2, :2] = 0.0
+        x = self._x.copy()
+        P = self._P.copy()
+        x[:2] = fix.xy
+        P[:2, :2] = fix.covariance
+        P[:2, 2] = P[2, :2] = 0.0
+        if self._fusion is not None:
+            self._fusion.set_pose(x, P, independent=False)
+        self._x, self._P = x, P
         self._href = None
         self.counters["resets"] += 1
         self.counters["fixes"] += 1
@@ -2000,6 +2244,7 @@ class Localizer:
 
 __all__ = [
     "DEFAULT_SIGMA_M",
+    "ESTIMATORS",
     "METHODS",
     "BatchFix",
     "Fix",

@@ -30,10 +30,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from teamd.agent import Agent, AgentDevices
 from teamd.config import AgentConfig, SimDevices, SinkConfig
+from teamd.errors import ConfigError
 from teamd.grid import OccupancyGrid, compare_maps
 from teamd.mapio import write_map_server
 from teamd.mesh import Mesh, MeshSettings, free_tcp_port
 from teamd.sim.clock import SimClock
+from teamd.sim.hil import HilRobot
 from teamd.sim.simulation import SimParams, Simulation
 from teamd.sim.world import RobotStart, World, load_world
 from teamd.sink import Sink
@@ -284,6 +286,9 @@ async def mission(s: MissionSettings) -> MissionResult:
     )
     wall0 = time.monotonic()
     agents: list[Agent] = []
+    hils: list[HilRobot] = []
+    if s.hil_robots > len(ids):
+        raise ConfigError(f"--hil {s.hil_robots}: the mission has only {len(ids)} robots")
     async with AsyncExitStack() as stack:
         # Routers take about 0.5 s each to open: open them all before simulated time starts.
         sink_mesh = await stack.enter_async_context(Mesh(sink_cfg.mesh))
@@ -310,10 +315,19 @@ async def mission(s: MissionSettings) -> MissionResult:
                 devices=SimDevices(world=s.world, seed=s.seed),
             )
             mesh = meshes[i]
-            radio = await stack.enter_async_context(sim.radio(rid))
-            lidar = await stack.enter_async_context(sim.lidar(rid))
-            base = await stack.enter_async_context(sim.base(rid))
-            agents.append(Agent(cfg, AgentDevices(radio, lidar, base), mesh, clock))
+            devices: AgentDevices
+            if i < s.hil_robots:
+                # The real drivers over ptys served by this robot's emulators (teamd.sim.hil).
+                hil = await stack.enter_async_context(HilRobot(sim, rid, speedup=s.speedup))
+                hils.append(hil)
+                devices = await hil.open_devices(stack, clock)
+            else:
+                devices = AgentDevices(
+                    await stack.enter_async_context(sim.radio(rid)),
+                    await stack.enter_async_context(sim.lidar(rid)),
+                    await stack.enter_async_context(sim.base(rid)),
+                )
+            agents.append(Agent(cfg, devices, mesh, clock))
         rec = _Recorder(sim, agents, clock, s.sample_hz)
         prog = _Progress(s.progress, duration_s)
 
@@ -366,6 +380,7 @@ async def mission(s: MissionSettings) -> MissionResult:
         "map": map_metrics(merged, world),
         "agents": {str(a.id): a.status() for a in agents},
         "sink": sink.status(),
+        "hil": {str(h.robot_id): h.status() for h in hils},
     }
     return _finish(metrics, out, wall_s)
 

@@ -37,7 +37,7 @@ def _image_of(truth: TruthGrid) -> np.ndarray:
 def test_constant_offset_gives_its_rmse_and_stats() -> None:
     t = np.linspace(0, 100, 201)
     true_xy = np.c_[0.1 * t, np.sin(t)]
-    est_xy = true_xy + (0.3, -0.4)  # 0.5 m everywhere
+    est_xy = true_xy + np.array([0.3, -0.4])  # 0.5 m everywhere
     e = em.position_errors(true_xy, est_xy)
     np.testing.assert_allclose(e, 0.5)
     s = em.error_stats(e)
@@ -147,14 +147,7 @@ def test_image_placed_at_the_true_start_pose_has_no_pixel_error() -> None:
 
 
 def test_known_offset_gives_known_pixel_error() -> None:
-    # A room 60 × 40 cells; the map placed one cell (5 cm) too far right. Left wall column:
-    # truth occupied, estimate free (40 cells). Column 1: truth free, estimate occupied
-    # (38 cells, the corners excluded as the top and bottom walls overlap themselves). Right
-    # wall column 59: truth occupied, estimate its column 58 → free there and occupied in
-    # the shifted-away column; column 58 occupied in the estimate (38 cells); truth col 59
-    # estimate-unknown? No: the shifted image still covers it with its own wall, so col 59 is
-    # correct. Top/bottom rows at col 0: estimate free where truth is wall (2 corner cells
-    # counted in the 40 already). Total: 40 (col 0) + 38 (col 1)... computed directly below.
+    # A 60 × 40-cell room whose map is placed one cell (5 cm) too far right.
     truth = _room_truth()
     limits = (RES, 3.0 + RES, 0.0, 2.0)
     grid = em.grid_from_probability_image(_image_of(truth), limits, (0.0, 0.0, 0.0))
@@ -167,9 +160,10 @@ def test_known_offset_gives_known_pixel_error() -> None:
     ref = np.where(truth.occupied, 2, 1)
     expected = int(np.count_nonzero(est != ref))
     assert err.absolute_pixel_error == expected
-    # Column 0: 40 wall cells now unknown; column 1: 38 free cells now wall.
-    assert expected == 40 + 38
-    assert err.normalised == pytest.approx(78 / (40 * 60))
+    # By hand: column 0, 40 wall cells now unknown; column 1, 38 free cells now wall;
+    # column 59, 38 wall cells now free (the corners stay wall: top and bottom rows).
+    assert expected == 40 + 38 + 38
+    assert err.normalised == pytest.approx(116 / (40 * 60))
 
 
 def test_rotated_start_pose_places_a_pixel_where_expected() -> None:
@@ -201,6 +195,7 @@ def test_unknown_grey_stays_unknown_and_bad_input_is_refused() -> None:
 def test_replay_error_falls_as_the_room_is_seen_and_thinning_counts() -> None:
     truth = _room_truth()
     angles = np.arange(360) * math.pi / 180
+
     # Exact ranges from (1.5, 1.0) to the inner faces of the walls (0.05 .. 2.95, 0.05 .. 1.95).
     def ranges_from(x: float, y: float) -> np.ndarray:
         c, s = np.cos(angles), np.sin(angles)

@@ -3,6 +3,8 @@
 Every scenario runs real agents, a real sink and the simulator over real Zenoh routers on
 127.0.0.1 (multicast and gossip off, free ports), on a clock 10x faster than real time. The
 topology is what each router's ``connect`` says; :class:`Team` builds it from a links function.
+As in ``teamd sim``, the physics is paced by a scaled clock and every daemon waits on
+simulated time, so a loaded machine slows a scenario down instead of desynchronising it.
 
 Bounds. Each scenario was run several times on a loaded 2-core machine (other test suites
 running) while writing this file; the figures quoted next to each bound are the worst seen,
@@ -27,6 +29,8 @@ from teamd.agent import Agent, AgentDevices
 from teamd.config import AgentConfig, SimDevices, SinkConfig
 from teamd.grid import MergedGrid
 from teamd.mesh import Mesh, Overflow, free_tcp_port, loopback_settings
+from teamd.mission import _step_simulation
+from teamd.sim.clock import SimClock
 from teamd.sim.simulation import Simulation
 from teamd.sim.world import load_world
 from teamd.sink import Sink
@@ -39,7 +43,6 @@ from teamd.wire import (
     RangesMsg,
     TileMsg,
     decode,
-    encode,
 )
 
 TEAM = "team"
@@ -73,14 +76,14 @@ class RangeLog:
 @dataclass
 class Team:
     sim: Simulation
-    clock: ScaledClock
+    clock: SimClock
     sink: Sink
     sink_mesh: Mesh
     agents: dict[int, Agent]
     meshes: dict[int, Mesh]
     ports: dict[int | None, int]
     ranges: RangeLog
-    errors_m: dict[int, list[float]]
+    errors_m: dict[int, list[tuple[float, float]]]  # (team time, error m)
     tasks: dict[str, asyncio.Task[None]]
 
     def check(self) -> None:
@@ -91,7 +94,8 @@ class Team:
 
     async def run_until(self, t_s: float) -> None:
         """Let simulated time reach ``t_s`` (on the team's clock), watching the daemons."""
-        async with asyncio.timeout(self.clock.real_s(t_s - self.clock.now()) + WAIT_S):
+        # a loaded machine slows the whole team down (it waits on simulated time): allow 3x
+        async with asyncio.timeout(3 * self.clock.real_s(t_s - self.clock.now()) + WAIT_S):
             while self.clock.now() < t_s:
                 await self.clock.sleep(min(1.0, t_s - self.clock.now()))
                 self.check()
@@ -112,8 +116,8 @@ class Team:
         await self.meshes[rid].aclose()
         self.errors_m.pop(rid, None)
 
-    def max_error_m(self, rid: int) -> float:
-        return max(self.errors_m[rid])
+    def max_error_m(self, rid: int, after_s: float = 0.0) -> float:
+        return max(e for t, e in self.errors_m[rid] if t >= after_s)
 
 
 async def _record(team: Team) -> None:
@@ -123,7 +127,8 @@ async def _record(team: Team) -> None:
             if f"agent-{rid}" in team.tasks and agent.ready:
                 tx, ty, _ = team.sim.true_pose(rid)
                 p = agent.pose
-                team.errors_m.setdefault(rid, []).append(math.hypot(p.x_m - tx, p.y_m - ty))
+                err = math.hypot(p.x_m - tx, p.y_m - ty)
+                team.errors_m.setdefault(rid, []).append((team.clock.now(), err))
         await team.clock.sleep(0.5)
 
 
@@ -158,7 +163,9 @@ async def team(
             *(stack.enter_async_context(Mesh(s)) for s in [sink_cfg.mesh, *settings.values()])
         )
         sink_mesh, meshes = opened[0], dict(zip(ids, opened[1:], strict=True))
-        clock = ScaledClock(SPEEDUP)
+        # as `teamd sim` does: the physics paced by a scaled clock, everyone on simulated time
+        pace = ScaledClock(SPEEDUP)
+        clock = SimClock(sim, pace)
         agents = {}
         for rid in ids:
             st = starts[rid]
@@ -182,7 +189,7 @@ async def team(
         def spawn(name: str, coro: Coroutine[Any, Any, None]) -> None:
             tasks[name] = asyncio.create_task(coro, name=name)
 
-        spawn("simulation", sim.run(clock))
+        spawn("simulation", _step_simulation(sim, pace))
         spawn("sink", sink.run())
         for rid, agent in agents.items():
             spawn(f"agent-{rid}", agent.run())
@@ -266,16 +273,19 @@ async def test_a_killed_robot_is_dropped_and_the_schedule_reforms(tmp_path: Path
         assert all(victim in t.agents[r].schedule.members for r in survivors)
         assert t.ranges.to_peer(victim, after_s=0.0)
         fixes_before = {r: t.agents[r].counters.fixes for r in survivors}
-        windows_before = {r: t.agents[r]._window for r in survivors}
+        x_before = {r: t.sim.true_pose(r)[0] for r in survivors}
 
         t_kill = t.clock.now()
         await t.kill(victim)
         t_seen = await t.eventually(
-            lambda: all(victim not in t.agents[r].alive for r in survivors)
-            and not t.sink.robots[victim].alive
+            lambda: (
+                all(victim not in t.agents[r].alive for r in survivors)
+                and not t.sink.robots[victim].alive
+            )
         )
-        # a closed session is noticed within milliseconds, not a lease (measured < 0.1 s)
-        assert t_seen - t_kill < 2.0
+        # A closed session is noticed at once, not after a lease: the 3 s lease would take
+        # ~2.75 s of real time (zenoh.md §4). Measured 0.01-0.25 s real on a loaded machine.
+        assert t.clock.real_s(t_seen - t_kill) < 1.5
         await t.run_until(t_seen + 60.0)
 
         window_s = t.agents[survivors[0]].config.window_s
@@ -285,7 +295,7 @@ async def test_a_killed_robot_is_dropped_and_the_schedule_reforms(tmp_path: Path
             # no window is given to the victim from one window after the notice on
             owners = {s.owner for s in sched.slots(t_seen + window_s, t_seen + 60.0)}
             assert victim not in owners
-            assert owners <= set(survivors)
+            assert owners - {None} == set(survivors)
             assert t.agents[rid].counters.schedule_reforms >= 1
             assert t.agents[rid].neighbours.get(victim) is None
         # the survivors agree on who owns every slot after the change
@@ -295,9 +305,10 @@ async def test_a_killed_robot_is_dropped_and_the_schedule_reforms(tmp_path: Path
         # nobody ranges to the victim once its window of notice has passed (a round that began
         # before the notice may still finish: at most one window)
         assert not t.ranges.to_peer(victim, after_s=t_seen + window_s)
-        # every survivor still drives in its windows and keeps getting fixes from 3 anchors
+        # every survivor still drives down the corridor in its windows (about 0.2 m/s for a
+        # quarter of the time: 3 m in 60 s; measured >= 2.4 m) and keeps getting fixes
         for rid in survivors:
-            assert t.agents[rid]._window >= windows_before[rid] + 2, rid
+            assert t.sim.true_pose(rid)[0] - x_before[rid] > 1.0, rid
             assert t.agents[rid].counters.fixes >= fixes_before[rid] + 2, rid
             assert t.max_error_m(rid) < 0.5, rid  # measured max 0.16 m
 
@@ -305,32 +316,48 @@ async def test_a_killed_robot_is_dropped_and_the_schedule_reforms(tmp_path: Path
 # ------------------------------------------------------------------------------ a rogue session
 
 
-def _rogue_payloads() -> list[tuple[str, bytes, DropReason]]:
-    good_pose = PoseMsg(
-        robot=1, t=1.0, seq=1, x=0.0, y=0.0, theta=0.0, cov=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0),
-        source="fix", n_anchors=3,
-    ).model_dump()  # fmt: skip
-    good_tile = TileMsg(
-        robot=1, t=1.0, tx=0, ty=0, version=10**6, resolution_m=0.05, tile_cells=64, data=b"x"
-    ).model_dump()
+ROGUE_BASE_ID = 20  # kind i goes on robot 20 + i's keys: no two kinds (nor an honest robot's
+# messages) share a key, so a receiver's inbox, which keeps the newest message per key, never
+# folds one into another and every kind is counted
 
-    def pack(d: dict[str, object]) -> bytes:
+
+def _rogue_payloads() -> list[tuple[str, bytes, DropReason]]:
+    def pose(rid: int, **over: object) -> bytes:
+        d = PoseMsg(
+            robot=rid, t=1.0, seq=1, x=0.0, y=0.0, theta=0.0,
+            cov=(1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), source="fix", n_anchors=3,
+        ).model_dump()  # fmt: skip
+        d.update(over)
         out: bytes = msgpack.packb(d, use_bin_type=True)
         return out
 
-    return [
-        (KEYS.pose(1), b"\xc1garbage", DropReason.MSGPACK),
-        (KEYS.pose(1), pack({**good_pose, "v": 7}), DropReason.VERSION),
-        (KEYS.pose(1), pack({**good_pose, "x": math.nan}), DropReason.NAN),
-        (KEYS.pose(1), pack({**good_pose, "y": -math.inf}), DropReason.NAN),
-        (KEYS.pose(1), pack({**good_pose, "robot": 2}), DropReason.KEY_MISMATCH),
-        (KEYS.pose(1), pack({**good_pose, "cov": [1, 2]}), DropReason.SCHEMA),
-        (KEYS.tile(1, 0, 0), pack({**good_tile, "data": b"\0" * (MAX_TILE_BYTES + 1)}),
-         DropReason.OVERSIZE),
-        (KEYS.tile(1, 0, 0), pack({**good_tile, "robot": 3}), DropReason.KEY_MISMATCH),
-        (KEYS.tile(1, 0, 0), pack(good_tile), DropReason.TILE_DATA),  # a huge version of junk
-        (KEYS.tile(1, 0, 0), pack({**good_tile, "tile_cells": 16}), DropReason.SCHEMA),
-    ]  # fmt: skip
+    def tile(rid: int, **over: object) -> bytes:
+        d = TileMsg(
+            robot=rid, t=1.0, tx=0, ty=0, version=10**6, resolution_m=0.05, tile_cells=64,
+            data=b"x",
+        ).model_dump()  # fmt: skip
+        d.update(over)
+        out: bytes = msgpack.packb(d, use_bin_type=True)
+        return out
+
+    kinds: list[tuple[str, Callable[[int], bytes], DropReason]] = [
+        ("pose", lambda r: b"\xc1garbage", DropReason.MSGPACK),
+        ("pose", lambda r: pose(r, v=7), DropReason.VERSION),
+        ("pose", lambda r: pose(r, x=math.nan), DropReason.NAN),
+        ("pose", lambda r: pose(r, y=-math.inf), DropReason.NAN),
+        ("pose", lambda r: pose(r, robot=r + 100), DropReason.KEY_MISMATCH),
+        ("pose", lambda r: pose(r, cov=[1, 2]), DropReason.SCHEMA),
+        ("tile", lambda r: tile(r, data=b"\0" * (MAX_TILE_BYTES + 1)), DropReason.OVERSIZE),
+        ("tile", lambda r: tile(r, robot=r + 100), DropReason.KEY_MISMATCH),
+        ("tile", lambda r: tile(r), DropReason.TILE_DATA),  # a huge version of junk bytes
+        ("tile", lambda r: tile(r, tile_cells=16), DropReason.SCHEMA),
+    ]
+    out = []
+    for i, (kind, make, reason) in enumerate(kinds):
+        rid = ROGUE_BASE_ID + i
+        key = KEYS.pose(rid) if kind == "pose" else KEYS.tile(rid, 0, 0)
+        out.append((key, make(rid), reason))
+    return out
 
 
 @pytest.mark.slow
@@ -343,24 +370,29 @@ async def test_a_rogue_sessions_garbage_is_dropped_and_the_run_is_unaffected(
         rogue = Mesh(loopback_settings(None, [t.ports[None]], mode="client"))
         async with rogue:
             await t.run_until(15.0)
+            # one bad message every 0.2 s of team time for 40 s, round robin, while the team
+            # initialises and maps
             sent = 0
-            # one burst per simulated second for 40 s, while the team initialises and maps
             while t.clock.now() < 55.0:
-                for key, payload, _ in bad:
-                    rogue.put(key, payload)
+                key, payload, _ = bad[sent % len(bad)]
+                rogue.put(key, payload)
                 sent += 1
-                await t.clock.sleep(1.0)
+                await t.clock.sleep(0.2)
                 t.check()
         await t.run_until(65.0)
+        per_kind = sent // len(bad)
         drops = t.sink.drops
-        for _, _, reason in bad:
-            assert drops[reason] >= sent // 2, (reason, drops.as_dict())  # some coalesce
-        assert set(drops.as_dict()) == {r.value for _, _, r in bad}
+        assert set(drops.as_dict()) == {r.value for _, _, r in bad}  # nothing honest dropped
+        assert drops.total <= sent
+        for reason in {r for _, _, r in bad}:
+            n_sent = sum(1 for i in range(sent) if bad[i % len(bad)][2] is reason)
+            assert drops[reason] >= 0.8 * n_sent, (reason, n_sent, drops.as_dict())
+        poses_sent = sum(1 for i in range(sent) if "/pose" in bad[i % len(bad)][0])
         for rid in ids:
-            agent_drops = t.agents[rid].drops.as_dict()  # the agents hear the pose garbage
-            assert agent_drops.get("msgpack", 0) >= sent // 2, (rid, agent_drops)
-            assert agent_drops.get("nan", 0) >= sent // 2, (rid, agent_drops)
-            assert set(t.agents[rid].neighbours._by_id) <= set(ids) - {rid}
+            agent_drops = t.agents[rid].drops  # the agents hear the pose garbage
+            assert agent_drops.total >= 0.8 * poses_sent, agent_drops.as_dict()
+            assert agent_drops[DropReason.NAN] >= 0.8 * 2 * per_kind, agent_drops.as_dict()
+            assert len(t.agents[rid].neighbours) == len(ids) - 1
         # the map holds exactly the agents' own tiles: nothing of the rogue's got in
         await sink_catches_up(t, ids)
         assert t.sink.merged.holdings() == {str(r): t.agents[r].grid.versions() for r in ids}

@@ -97,6 +97,8 @@ class EvalSettings(BaseModel):
     modes: tuple[Mode, ...] = ("tdma", "concurrent")
     slam: bool = True
     slam_particles: tuple[int, ...] = (50, 1)
+    # 2 = pfOptimalProposal (MRPT's "ICP-based, Grisetti's method"); 3 = pfAuxiliaryPFOptimal.
+    slam_pf_algorithm: Literal[2, 3] = 2
     slam_jobs: int = Field(2, ge=1)
     map_checkpoints: int = Field(25, ge=2)
     quick: bool = False
@@ -277,7 +279,13 @@ def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> Met
         for rid in slog.robot_ids
     }
     curve_map, replay = _replay(truth, slog, poses, s.duration_s, s.map_checkpoints)
-    merged = OccupancyGrid.load_map_server(run.out_dir / "merged.yaml")
+    merged_yaml = run.out_dir / "merged.yaml"
+    if merged_yaml.is_file():
+        merged = OccupancyGrid.load_map_server(merged_yaml)
+    else:
+        # The sink writes no map file when no robot sent a tile (e.g. a very short run).
+        log.warning("%s: no merged map; TEAM's map is empty", run.out_dir)
+        merged = OccupancyGrid(GridConfig(resolution_m=world.resolution_m))
     final = {k: float(v) for k, v in run.metrics["map"].items() if isinstance(v, int | float)}
     agents = run.metrics.get("agents", {})
     counters = {rid: a.get("counters", {}) for rid, a in agents.items() if isinstance(a, dict)}
@@ -898,7 +906,7 @@ def write_report(
         f"{st['duration_s']:g} simulated s at {st['speedup']:g}× speed-up; seed {st['seed']}; "
         f"estimators {', '.join(st['estimators'])}; LiDAR "
         f"{', '.join(f'{h:g}' for h in st['lidar_rates_hz'])} Hz; modes {', '.join(st['modes'])}; "
-        f"SLAM: MRPT rbpf-slam, PF_algorithm 2 (optimal proposal), "
+        f"SLAM: MRPT rbpf-slam, PF_algorithm {st['slam_pf_algorithm']}, "
         f"{', '.join(str(p) for p in st['slam_particles'])} particles, on the "
         f"`{REFERENCE_ESTIMATOR}` runs' sensor logs. Total wall time "
         f"{results['wall_s']['total']:.0f} s. The machine is shared with other jobs: CPU "

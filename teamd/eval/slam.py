@@ -105,6 +105,7 @@ class SlamSettings(BaseModel):
     lf_std_hit_m: float = Field(0.20, gt=0)
     lf_decimation: int = Field(5, ge=1)
     max_occupancy_certainty: float = Field(0.6, gt=0.5, lt=1)
+    seed: int = Field(0, ge=0)  # RANDOM_SEED: rbpf-slam otherwise seeds from the clock
     log_frequency: int = Field(0, ge=0)  # >0 also saves mapping_%05u.png every that many steps
     timeout_s: float = Field(3600.0, gt=0)
 
@@ -199,6 +200,7 @@ insertionAngDistance_deg={s.insert_ang_deg}
 localizeLinDistance={s.localize_lin_m}
 localizeAngDistance_deg={s.localize_ang_deg}
 verbosity_level=WARN
+RANDOM_SEED={s.seed}
 PF_algorithm={s.pf_algorithm}
 adaptiveSampleSize=0
 resamplingMethod={s.resampling}

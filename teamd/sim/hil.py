@@ -44,6 +44,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from contextlib import AsyncExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,10 +111,10 @@ class ScanReprojector:
     into the new sensor frame, q = R(-Δθ)(p - t), and the new beams are filled by walking the
     old returns in angle order. Between two neighbouring returns on one surface (ranges within
     0.2 m) the range is interpolated linearly in bearing; across a depth step the gap gets the
-    farther surface (what the disoccluded background most likely shows); every return also
-    lands in its nearest beam, and the nearest candidate wins (z-buffer). Beams with no
-    return before stay without one, so a returnless gap never becomes a phantom wall. From the
-    scan's own pose the result equals the scan's ranges (to ~1e-12 m).
+    farther surface (what the disoccluded background most likely shows); a return at the end
+    of a surface also lands in its nearest beam; the nearest candidate wins (z-buffer). Beams
+    with no return before stay without one, so a returnless gap never becomes a phantom wall.
+    From the scan's own pose the result equals the scan's ranges (to ~1e-12 m).
     """
 
     def __init__(self) -> None:
@@ -192,12 +193,17 @@ class ScanReprojector:
         ok = ok & (r >= self.min_range_m) & (r <= self.max_range_m)
         out = np.full(n, np.inf)
 
-        idx = np.flatnonzero(ok)
+        j = np.roll(np.arange(n), -1)
+        pair = ok & ok[j]
+        surface = pair & (np.abs(r[j] - r) <= _SURFACE_STEP_M)  # i and i+1 on one surface
+        # A return without a same-surface neighbour on both sides (an edge, a thin object)
+        # also lands in its nearest beam, so edges keep their extent; interior returns are
+        # covered by interpolation, which has no half-beam bearing error.
+        lone = ok & ~(surface & np.roll(surface, 1))
+        idx = np.flatnonzero(lone)
         near = np.rint(b[idx] / step).astype(np.int64) % n
         np.minimum.at(out, near, r[idx])
 
-        j = np.roll(np.arange(n), -1)
-        pair = ok & ok[j]
         i0 = np.flatnonzero(pair)
         if i0.size:
             i1 = j[i0]
@@ -217,9 +223,8 @@ class ScanReprojector:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     w = np.where(np.abs(span) > 1e-15, (k * step - b0[rep]) / span, 0.0)
                 w = np.clip(w, 0.0, 1.0)
-                same_surface = np.abs(r1 - r0) <= _SURFACE_STEP_M
                 value = np.where(
-                    same_surface[rep],
+                    surface[i0][has][rep],
                     r0[rep] + w * (r1[rep] - r0[rep]),
                     np.maximum(r0, r1)[rep],
                 )
@@ -450,8 +455,9 @@ class _HilScene:
         self._step = 2.0 * math.pi / sim.params.lidar_beams
 
     def take(self, scan: Scan) -> None:
+        """A new sim scan; called in the step that made it (the fleet is at the scan's pose)."""
         if abs(self.sim.t_s - scan.stamp_s) > 1e-9:
-            self.late_poses += 1
+            self.late_poses += 1  # taken after the sim moved on: the pose is approximate
         self.projector.update(scan, self.sim.true_pose(self.robot_id))
 
     def look_from_now(self) -> None:
@@ -544,7 +550,7 @@ class HilRobot:
         self.opencr: OpenCREmulator = _HilOpenCR(sim, robot_id, self.speedup)
         self.lidar: Lds01Emulator | Lds02Emulator | None = None
         self._stack: AsyncExitStack | None = None
-        self._feeder: asyncio.Task[None] | None = None
+        self._untap: Callable[[], None] = lambda: None
         self._made_dir = False
         self.ports: dict[str, str] = {}
 
@@ -560,12 +566,23 @@ class HilRobot:
             return None
         return self.sim.uwb_sample(a, b)
 
-    async def _feed_scans(self) -> None:
-        # The sim's own LiDAR device delivers each scan in the step that made it, so the pose
-        # read here is normally the pose the scan was taken at (else counted in late_poses).
-        async with self.sim.lidar(self.robot_id) as lidar:
-            while True:
-                self.scene.take(await lidar.read_scan(timeout_s=None))
+    def _tap_scans(self) -> None:
+        """Take each of the robot's sim scans in the step that makes it, at its true pose.
+
+        The simulation hands a new scan to the robot's SimLidar inside the physics step, while
+        the fleet still stands where the scan was taken; wrapping that device's ``deliver``
+        (nobody else reads this robot's SimLidar: its agent uses the real drivers) gives the
+        exact pose, where a task woken afterwards may find the sim already a step further.
+        """
+        lidar = self.sim.lidar(self.robot_id)
+        original = lidar.deliver
+
+        def deliver(scan: Scan) -> None:
+            self.scene.take(scan)
+            original(scan)
+
+        lidar.deliver = deliver  # type: ignore[method-assign]
+        self._untap = lambda: setattr(lidar, "deliver", original)
 
     # -- lifetime -----------------------------------------------------------------------------
 
@@ -597,9 +614,8 @@ class HilRobot:
                 "lidar": f"pty:{lidar_link}",
                 "opencr": f"pty:{link_dir / 'opencr'}",
             }
-            self._feeder = asyncio.create_task(
-                self._feed_scans(), name=f"hil{self.robot_id}-scan-feed"
-            )
+            self._tap_scans()
+            stack.callback(self._untap)
         except BaseException:
             await stack.aclose()
             self._cleanup_dir()
@@ -614,10 +630,6 @@ class HilRobot:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        feeder, self._feeder = self._feeder, None
-        if feeder is not None:
-            feeder.cancel()
-            await asyncio.gather(feeder, return_exceptions=True)
         stack, self._stack = self._stack, None
         try:
             if stack is not None:

@@ -1,0 +1,598 @@
+"""Deterministic leapfrog harness: the team's drift measured on the simulator, without agents.
+
+One :class:`~teamd.sim.simulation.Simulation` stepped by hand (no clock, no Zenoh). The robots
+stand in a staggered two-lane formation along a route (the world's centre line) and move one
+at a time: the rearmost drives along the centre line to ``ahead_m`` in front of the leader and
+stops in the other lane. While it drives it ranges to the standing robots exactly as
+:class:`teamd.agent.Agent` does (``samples`` UWB exchanges per anchor at the radio's rate,
+averaged by :func:`teamd.localize.average_ranges`, odometry-compensated to the end of the
+round for every estimator but ``paper``, sigma = spread/√n, anchors at the standing robots'
+*estimated* positions with their published covariance), and its Localizer predicts from wheel
+odometry at ``odom_rate_hz``; each standing robot's Localizer predicts from its own (drifting)
+odometry too. A stationary round closes each hop, as the end of a TDMA window does.
+
+The motion control steers by the true pose, so every estimator sees the same path and, for a
+seed, the same sensor readings: comparisons between estimators are paired.
+
+Pure simulation plus :mod:`teamd.localize`; used by ``benchmarks/leapfrog.py`` and the drift
+tests.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from teamd.errors import ConfigError
+from teamd.localize import Localizer, PoseEstimate, average_ranges, select_anchors
+from teamd.sim.devices import uwb_sample
+from teamd.sim.simulation import SimParams, Simulation
+from teamd.sim.world import RobotStart, Scenario, World, load_world
+from teamd.smoother import SmootherSettings, Stop, TeamSmoother
+
+__all__ = [
+    "HopRecord",
+    "LeapfrogConfig",
+    "LeapfrogResult",
+    "SmootherObserver",
+    "StopObserver",
+    "drift_params",
+    "run_leapfrog",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+_MIN_SIGMA_M = 0.02  # the agent's floor on a burst's spread (teamd.agent._apply_ranges)
+_CHI2_2_95 = 5.991  # χ²(2) 95 % quantile: a single 2-D NEES sample's bound
+
+
+def drift_params(**overrides: object) -> SimParams:
+    """The issue's realistic error budget: 1 % wheel-radius scale error per robot (σ), gyro
+    bias 0.05 °/s (± 0.02 °/s per robot), UWB σ 0.1 m, LiDAR σ 0.01 m."""
+    base: dict[str, object] = {
+        "wheel_scale_error": 0.0,
+        "wheel_scale_error_sigma": 0.01,
+        "gyro_bias_radps": math.radians(0.05),
+        "gyro_bias_sigma_radps": math.radians(0.02),
+        "uwb_sigma_m": 0.10,
+        "lidar_sigma_m": 0.01,
+    }
+    base.update(overrides)
+    return SimParams.model_validate(base)
+
+
+@dataclass(frozen=True)
+class LeapfrogConfig:
+    """One leapfrog run. ``progress_m`` of the leader along the route, or ``duration_s`` of
+    simulated time, whichever comes first; errors are recorded every ``checkpoint_m``."""
+
+    world: str = "corridor"
+    n_robots: int = 4
+    seed: int = 0
+    estimator: str = "ekf"
+    progress_m: float = 100.0
+    duration_s: float = math.inf
+    ahead_m: float = 1.0
+    lane_m: float = 0.6
+    samples: int = 10
+    max_anchors: int = 6
+    odom_rate_hz: float = 20.0
+    checkpoint_m: float = 10.0
+    physics_dt_s: float = 0.1
+    hop_timeout_s: float = 120.0
+    world_seed: int = 0
+    params: SimParams = field(default_factory=drift_params)
+    localizer_kwargs: tuple[tuple[str, object], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.n_robots < 4:
+            raise ConfigError(f"leapfrog needs >= 4 robots (3 anchors + 1 mover), got {self.n_robots}")
+        for name in ("progress_m", "ahead_m", "lane_m", "checkpoint_m", "physics_dt_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"LeapfrogConfig.{name} must be finite and > 0, got {v}")
+        if not self.duration_s > 0:
+            raise ConfigError(f"LeapfrogConfig.duration_s must be > 0, got {self.duration_s}")
+
+
+@dataclass(frozen=True, slots=True)
+class RangeStop:
+    """One anchor's averaged range at a stop: peer id, mean and spread (m), sample count."""
+
+    peer: int
+    mean_m: float
+    spread_m: float
+    n: int
+
+
+@dataclass(frozen=True)
+class HopRecord:
+    """What the mover measured at the stationary round that ends a hop (the smoother's input).
+
+    ``odom`` the raw wheel-odometry pose (own odometry frame) at the stop; ``ranges`` the
+    stationary round; ``anchor_xy`` (k, 2) and ``anchor_cov`` (k, 2, 2) the anchors as used;
+    ``odom_increment``/``odom_cov`` the motion since this robot's previous stop
+    (:meth:`teamd.localize.Localizer.mark_stop`), what ``RangesMsg`` carries.
+    """
+
+    hop: int
+    robot: int
+    t_s: float
+    odom: tuple[float, float, float]
+    ranges: tuple[RangeStop, ...]
+    anchor_xy: FloatArray
+    anchor_cov: FloatArray
+    odom_increment: tuple[float, float, float]
+    odom_cov: FloatArray
+
+
+class StopObserver(Protocol):
+    """Told of every stop; may return corrected poses (x, y, θ, cov (3, 3)) per robot id."""
+
+    def __call__(
+        self, rec: HopRecord, poses: dict[int, PoseEstimate]
+    ) -> dict[int, tuple[tuple[float, float, float], FloatArray]] | None: ...
+
+
+@dataclass
+class LeapfrogResult:
+    """Per checkpoint: leader progress (m), worst and per-robot position errors (m); per hop:
+    every robot's 2-D NEES and error. ``cpu_per_update_s`` is the mean process CPU time of one
+    ``update_ranges`` call; ``updates`` how many were made."""
+
+    config: LeapfrogConfig
+    progress_m: list[float] = field(default_factory=list)
+    worst_err_m: list[float] = field(default_factory=list)
+    errors_m: list[list[float]] = field(default_factory=list)
+    hop_nees: list[float] = field(default_factory=list)
+    hop_err_m: list[float] = field(default_factory=list)
+    max_err_m: float = 0.0
+    hops: int = 0
+    failed_hops: int = 0
+    sim_time_s: float = 0.0
+    updates: int = 0
+    cpu_update_s: float = 0.0
+    wall_s: float = 0.0
+    counters: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def cpu_per_update_s(self) -> float:
+        return self.cpu_update_s / max(self.updates, 1)
+
+    @property
+    def final_worst_m(self) -> float:
+        return self.worst_err_m[-1] if self.worst_err_m else math.nan
+
+    @property
+    def nees_mean(self) -> float:
+        return float(np.mean(self.hop_nees)) if self.hop_nees else math.nan
+
+    @property
+    def nees_outside(self) -> float:
+        """Fraction of single NEES samples above the χ²(2) 95 % quantile (0.05 if consistent)."""
+        if not self.hop_nees:
+            return math.nan
+        return float(np.mean(np.asarray(self.hop_nees) > _CHI2_2_95))
+
+
+class _Route:
+    """A polyline centre line parameterised by arc length s."""
+
+    def __init__(self, points_xy: Sequence[tuple[float, float]]) -> None:
+        P = np.asarray(points_xy, dtype=np.float64)
+        keep = np.concatenate(([True], np.linalg.norm(np.diff(P, axis=0), axis=1) > 1e-6))
+        self.P = P[keep]
+        seg = np.linalg.norm(np.diff(self.P, axis=0), axis=1)
+        self.s = np.concatenate(([0.0], np.cumsum(seg)))
+        self.length_m = float(self.s[-1])
+
+    def point(self, s_m: float) -> tuple[float, float, float]:
+        """(x, y, heading) of the centre line at arc length ``s_m`` (clamped)."""
+        s = min(max(s_m, 0.0), self.length_m)
+        i = int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2))
+        a, b = self.P[i], self.P[i + 1]
+        f = (s - self.s[i]) / max(self.s[i + 1] - self.s[i], 1e-12)
+        p = a + f * (b - a)
+        return float(p[0]), float(p[1]), math.atan2(float(b[1] - a[1]), float(b[0] - a[0]))
+
+    def offset(self, s_m: float, lateral_m: float) -> tuple[float, float]:
+        x, y, h = self.point(s_m)
+        return x - lateral_m * math.sin(h), y + lateral_m * math.cos(h)
+
+    def project(self, xy: Sequence[float]) -> float:
+        """Arc length of the centre-line point nearest ``xy``."""
+        q = np.asarray(xy[:2], dtype=np.float64)
+        a, b = self.P[:-1], self.P[1:]
+        ab = b - a
+        t = np.clip(np.einsum("kd,kd->k", q - a, ab) / np.einsum("kd,kd->k", ab, ab), 0.0, 1.0)
+        foot = a + t[:, None] * ab
+        i = int(np.argmin(np.linalg.norm(foot - q, axis=1)))
+        return float(self.s[i] + t[i] * (self.s[i + 1] - self.s[i]))
+
+
+class _SightLines:
+    """World line of sight, answered from a distance field where the segment is far from walls.
+
+    ``safe`` is a lower bound of the distance from any point of a cell to any occupied cell,
+    so a segment stepped by it (sphere tracing) that never comes within a cell of a wall sees
+    through; otherwise the world's exact cell traversal decides. Same answers, ~50x cheaper in
+    open tubes.
+    """
+
+    def __init__(self, world: World) -> None:
+        from scipy import ndimage
+
+        occ = np.asarray(world.occupied, dtype=np.bool_)
+        self.world = world
+        self.res = float(world.resolution_m)
+        self.ox, self.oy = world.origin_xy
+        edt = np.asarray(ndimage.distance_transform_edt(~occ), dtype=np.float64) * self.res
+        self.safe: list[list[float]] = np.where(occ, -1.0, edt - self.res * math.sqrt(2.0)).tolist()
+        self.h, self.w = occ.shape
+
+    def _safe_at(self, x: float, y: float) -> float:
+        c = int((x - self.ox) / self.res)
+        r = int((y - self.oy) / self.res)
+        if not (0 <= r < self.h and 0 <= c < self.w):
+            return -1.0
+        return self.safe[r][c]
+
+    def __call__(self, px: float, py: float, qx: float, qy: float) -> bool:
+        length = math.hypot(qx - px, qy - py)
+        ux, uy = (qx - px) / max(length, 1e-12), (qy - py) / max(length, 1e-12)
+        t = 0.0
+        while t < length:
+            c = self._safe_at(px + t * ux, py + t * uy)
+            if c < self.res:
+                return self.world.line_of_sight((px, py), (qx, qy))
+            t += c
+        return self._safe_at(qx, qy) >= self.res or self.world.line_of_sight((px, py), (qx, qy))
+
+
+def _route_for(world: World) -> _Route:
+    r0 = world.scenario.robots[0]
+    starts = world.scenario.robots
+    cx = float(np.mean([r.x_m for r in starts]))
+    cy = float(np.mean([r.y_m for r in starts]))
+    pts: list[tuple[float, float]] = [(cx - 1.0 * math.cos(r0.theta_rad), cy - 1.0 * math.sin(r0.theta_rad))]
+    pts += list(r0.waypoints)
+    last = pts[-1]
+    h = r0.target_heading_rad
+    if not r0.waypoints:
+        pts.append((cx, cy))
+        last = (cx, cy)
+    pts.append((last[0] + 200.0 * math.cos(h), last[1] + 200.0 * math.sin(h)))
+    return _Route(pts)
+
+
+class _Harness:
+    def __init__(
+        self,
+        cfg: LeapfrogConfig,
+        make: Callable[[int, tuple[float, float, float]], Localizer] | None,
+        observer: StopObserver | None,
+    ) -> None:
+        self.cfg = cfg
+        base = load_world(cfg.world, seed=cfg.world_seed)
+        self.route = _route_for(base)
+        n = cfg.n_robots
+        starts = []
+        # staggered formation: robot k at ahead_m·(n-1-k) behind the leader, lanes alternating
+        for k in range(n):
+            s = 1.0 + cfg.ahead_m * (n - 1 - k)
+            lane = cfg.lane_m if k % 2 == 0 else -cfg.lane_m
+            x, y = self.route.offset(s, lane)
+            h = self.route.point(s)[2]
+            starts.append(RobotStart(robot_id=k, x_m=x, y_m=y, theta_rad=h, target_heading_rad=h))
+        world = World(
+            base.name, base.occupied, base.resolution_m, base.origin_xy,
+            Scenario(base.name, tuple(starts), base.scenario.duration_s), base.seed,
+        )  # fmt: skip
+        params = cfg.params.model_copy(
+            update={"physics_dt_s": cfg.physics_dt_s, "lidar_rate_hz": 1e-6}
+        )
+        self.sim = Simulation(world, params, seed=cfg.seed, record=False)
+        self.sight = _SightLines(world)
+        # UWB noise streams of the harness's own (the simulator's are private), one per robot
+        self.uwb_rng = {
+            r.robot_id: np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(r.robot_id, 7)))
+            for r in starts
+        }
+        self.ids = list(self.sim.robot_ids)
+        self.lane = {k: (cfg.lane_m if k % 2 == 0 else -cfg.lane_m) for k in self.ids}
+        kwargs = dict(cfg.localizer_kwargs)
+
+        def default_make(rid: int, pose: tuple[float, float, float]) -> Localizer:
+            return Localizer(pose, estimator=cfg.estimator, **kwargs)  # type: ignore[arg-type]
+
+        mk = make if make is not None else default_make
+        self.loc = {r.robot_id: mk(r.robot_id, (r.x_m, r.y_m, r.theta_rad)) for r in starts}
+        for rid in self.ids:
+            self.loc[rid].predict(self._odom(rid), 0.0)
+            self.loc[rid].mark_stop()
+        self.observer = observer
+        self.uwb_period_s = 1.0 / params.uwb_rate_hz
+        # UWB exchanges per physics step (the radio's 20 Hz against a coarser physics step)
+        self.per_step = max(1, round(cfg.physics_dt_s / self.uwb_period_s))
+        self.odom_period_s = 1.0 / cfg.odom_rate_hz
+        self._next_odom_s = 0.0
+        self.mover: int | None = None
+        self.path: list[tuple[float, float]] = []
+        self.odo_hist: list[tuple[float, tuple[float, float, float]]] = []
+        self.result = LeapfrogResult(cfg)
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def _odom(self, rid: int) -> tuple[float, float, float]:
+        o = self.sim.odometry(rid)
+        return (o.x_m, o.y_m, o.theta_rad)
+
+    def _control(self) -> None:
+        """Waypoint pursuit on the true pose: turn in place when far off, else drive."""
+        k = self.mover
+        if k is None:
+            return
+        if not self.path:
+            self.sim.set_command(k, 0.0, 0.0)
+            return
+        x, y, th = self.sim.true_pose(k)
+        gx, gy = self.path[0]
+        dist = math.hypot(gx - x, gy - y)
+        final = len(self.path) == 1
+        if dist < (0.05 if final else 0.3):
+            self.path.pop(0)
+            if not self.path:
+                self.sim.set_command(k, 0.0, 0.0)
+                return
+            gx, gy = self.path[0]
+            dist = math.hypot(gx - x, gy - y)
+        err = math.remainder(math.atan2(gy - y, gx - x) - th, 2.0 * math.pi)
+        w = max(-1.5, min(1.5, 2.5 * err))
+        v = 0.0 if abs(err) > 0.5 else min(0.22, 0.6 * dist + 0.04) * math.cos(err)
+        self.sim.set_command(k, v, w)
+
+    def _tick(self) -> None:
+        self._control()
+        self.sim.step()
+        t = self.sim.t_s
+        if self.mover is not None and t >= self._next_odom_s - 1e-9:
+            self._next_odom_s += self.odom_period_s
+            q = self._odom(self.mover)
+            self.odo_hist.append((t, q))
+            self.loc[self.mover].predict(q, t)
+
+    def _standing_predict(self) -> None:
+        t = self.sim.t_s
+        for rid in self.ids:
+            if rid != self.mover:
+                self.loc[rid].predict(self._odom(rid), t)
+
+    def _uwb(self, rid: int, peer: int, n: int) -> list[float]:
+        """``n`` raw ranges now, from the simulator's sensor model (paper eq. (1), NLOS option);
+        a sample with no reading is dropped, as the radio drops it."""
+        px, py, _ = self.sim.true_pose(rid)
+        qx, qy, _ = self.sim.true_pose(peer)
+        d = math.hypot(qx - px, qy - py)
+        prm = self.sim.params
+        los = d <= prm.uwb_max_range_m and self.sight(px, py, qx, qy)
+        out = []
+        for _ in range(n):
+            r = uwb_sample(d, los, prm, self.uwb_rng[rid])
+            if r is not None and math.isfinite(r) and r >= 0.0:
+                out.append(r)
+        return out
+
+    def _odo_at(self, t_s: float) -> tuple[float, float, float] | None:
+        """Raw odometry of the mover at ``t_s``, interpolated (the agent's PoseHistory.at)."""
+        h = self.odo_hist
+        if not h:
+            return None
+        if t_s >= h[-1][0]:
+            return h[-1][1] if t_s - h[-1][0] <= 0.25 else None
+        lo, hi = 0, len(h) - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if h[mid][0] <= t_s:
+                lo = mid
+            else:
+                hi = mid
+        (t0, p0), (t1, p1) = h[lo], h[hi]
+        if t_s < t0:
+            return p0 if t0 - t_s <= 0.25 else None
+        a = (t_s - t0) / max(t1 - t0, 1e-12)
+        dth = math.remainder(p1[2] - p0[2], 2.0 * math.pi)
+        return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
+
+    # -- ranging (Agent._range_until / _apply_ranges) ---------------------------------------
+    def _round(self, moving: bool) -> tuple[list[RangeStop], FloatArray, FloatArray] | None:
+        k = self.mover
+        assert k is not None
+        me = self.loc[k]
+        others = [r for r in self.ids if r != k]
+        cand = np.array([self.loc[r].pose.xy for r in others])
+        kk = 3 if self.cfg.estimator == "paper" else min(self.cfg.max_anchors, len(others))
+        chosen = [others[int(i)] for i in select_anchors(me.pose.xy, cand, k=kk)]
+        obs: list[tuple[int, float, float, int, float, float]] = []
+        for peer in chosen:
+            t_start = self.sim.t_s
+            raw: list[float] = []
+            while len(raw) < self.cfg.samples:
+                self._tick()
+                raw += self._uwb(k, peer, min(self.per_step, self.cfg.samples - len(raw)))
+            self._standing_predict()
+            if not raw:
+                continue
+            mean, spread = average_ranges(np.asarray(raw))
+            stamp = self.sim.t_s
+            obs.append((peer, mean, spread, len(raw), 0.5 * (t_start + stamp), stamp))
+        if not obs:
+            return None
+        stamp = max(o[5] for o in obs)
+        pose = me.pose
+        A = np.array([self.loc[o[0]].pose.xy for o in obs])
+        Ca = np.array([np.asarray(self.loc[o[0]].pose.covariance)[:2, :2] for o in obs])
+        ranges = np.array([self._compensated(o[1], o[4], stamp, A[i], pose) for i, o in enumerate(obs)])
+        sig = np.array([max(o[2], _MIN_SIGMA_M) / math.sqrt(max(o[3], 1)) for o in obs])
+        c0 = time.process_time()
+        me.update_ranges(A, ranges, sig, stamp, anchor_cov=Ca, moving=moving)
+        self.result.cpu_update_s += time.process_time() - c0
+        self.result.updates += 1
+        stops = [RangeStop(o[0], o[1], o[2], o[3]) for o in obs]
+        return stops, A, Ca
+
+    def _compensated(
+        self, mean_m: float, t_mid: float, t_to: float, a_xy: FloatArray, pose: PoseEstimate
+    ) -> float:
+        if self.cfg.estimator == "paper":
+            return mean_m
+        q0, q1 = self._odo_at(t_mid), self._odo_at(t_to)
+        if q0 is None or q1 is None:
+            return mean_m
+        rot = pose.theta_rad - q1[2]
+        c, s = math.cos(rot), math.sin(rot)
+        ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
+        mx, my = c * ddx - s * ddy, s * ddx + c * ddy
+        dx, dy = pose.x_m - float(a_xy[0]), pose.y_m - float(a_xy[1])
+        d = math.hypot(dx, dy)
+        if d < 1e-6:
+            return mean_m
+        return max(0.0, mean_m + (dx * mx + dy * my) / d)
+
+    # -- the leapfrog -----------------------------------------------------------------------
+    def _s_true(self, rid: int) -> float:
+        return self.route.project(self.sim.true_pose(rid))
+
+    def _hop(self, hop: int) -> bool:
+        s_all = {rid: self._s_true(rid) for rid in self.ids}
+        k = min(s_all, key=lambda r: s_all[r])
+        s_lead = max(s_all.values())
+        s_goal = min(s_lead + self.cfg.ahead_m, self.route.length_m - 1.0)
+        lane = -self.lane[max(s_all, key=lambda r: s_all[r])]
+        self.lane[k] = lane
+        s0 = s_all[k]
+        path = [self.route.offset(s, 0.0) for s in np.arange(s0 + 0.4, s_goal - 0.5, 1.0)]
+        path.append(self.route.offset(s_goal - 0.5, 0.5 * lane))
+        path.append(self.route.offset(s_goal, lane))
+        self.mover, self.path = k, path
+        self.odo_hist = []
+        self._next_odom_s = self.sim.t_s
+        t_end = self.sim.t_s + self.cfg.hop_timeout_s
+        self._tick()
+        while self.path and self.sim.t_s < t_end:
+            self._round(moving=True)
+        ok = not self.path
+        self.path = []
+        for _ in range(3):  # stop completely before the stationary round
+            self._tick()
+        got = self._round(moving=False)
+        inc, inc_cov = self.loc[k].mark_stop()
+        if got is not None and self.observer is not None:
+            stops, A, Ca = got
+            rec = HopRecord(hop, k, self.sim.t_s, self._odom(k), tuple(stops), A, Ca, inc, inc_cov)
+            fixed = self.observer(rec, {rid: self.loc[rid].pose for rid in self.ids})
+            for rid, (pose, cov) in (fixed or {}).items():
+                self.loc[rid].reset(pose, cov, self.sim.t_s, "fix")
+        self.mover = None
+        return ok
+
+    def _errors(self) -> list[float]:
+        out = []
+        for rid in self.ids:
+            p = self.loc[rid].pose
+            tx, ty, _ = self.sim.true_pose(rid)
+            out.append(math.hypot(p.x_m - tx, p.y_m - ty))
+        return out
+
+    def _nees(self) -> list[float]:
+        out = []
+        for rid in self.ids:
+            p = self.loc[rid].pose
+            tx, ty, _ = self.sim.true_pose(rid)
+            e = np.array([p.x_m - tx, p.y_m - ty])
+            P = np.asarray(p.covariance)[:2, :2]
+            try:
+                out.append(float(e @ np.linalg.solve(P, e)))
+            except np.linalg.LinAlgError:
+                out.append(math.inf)
+        return out
+
+    def run(self) -> LeapfrogResult:
+        cfg, res = self.cfg, self.result
+        wall0 = time.perf_counter()
+        s_lead0 = max(self._s_true(r) for r in self.ids)
+        next_cp = cfg.checkpoint_m
+        hop = 0
+        res.progress_m.append(0.0)
+        res.errors_m.append(self._errors())
+        res.worst_err_m.append(max(res.errors_m[-1]))
+        while self.sim.t_s < cfg.duration_s:
+            hop += 1
+            if not self._hop(hop):
+                res.failed_hops += 1
+            errs = self._errors()
+            res.hop_err_m += errs
+            res.hop_nees += self._nees()
+            res.max_err_m = max(res.max_err_m, max(errs))
+            progress = max(self._s_true(r) for r in self.ids) - s_lead0
+            while progress >= next_cp - 1e-9 and next_cp <= cfg.progress_m + 1e-9:
+                res.progress_m.append(next_cp)
+                res.errors_m.append(errs)
+                res.worst_err_m.append(max(errs))
+                next_cp += cfg.checkpoint_m
+            if progress >= cfg.progress_m or max(self._s_true(r) for r in self.ids) >= self.route.length_m - 1.5:
+                break
+        res.hops = hop
+        res.sim_time_s = self.sim.t_s
+        res.wall_s = time.perf_counter() - wall0
+        tot: dict[str, int] = {}
+        for loc in self.loc.values():
+            for key, v in loc.counters.items():
+                tot[key] = tot.get(key, 0) + v
+        res.counters = tot
+        return res
+
+
+class SmootherObserver:
+    """The team smoother in the loop: every stop goes into a :class:`TeamSmoother` (as the
+    sink would get it from ``RangesMsg``), and every robot takes the smoothed newest pose."""
+
+    def __init__(self, settings: SmootherSettings | None = None) -> None:
+        self.smoother = TeamSmoother(settings)
+        self._started = False
+
+    def __call__(
+        self, rec: HopRecord, poses: dict[int, PoseEstimate]
+    ) -> dict[int, tuple[tuple[float, float, float], FloatArray]] | None:
+        sm = self.smoother
+        if not self._started:
+            self._started = True
+            for rid, p in poses.items():
+                if rid != rec.robot:
+                    sm.add(Stop(rid, 0, 0.0, (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)))
+        me = poses[rec.robot]
+        ranges = tuple(
+            (o.peer, o.mean_m, max(o.spread_m, _MIN_SIGMA_M) / math.sqrt(max(o.n, 1)))
+            for o in rec.ranges
+        )
+        sm.add(
+            Stop(
+                rec.robot, rec.hop, rec.t_s, (me.x_m, me.y_m, me.theta_rad),
+                np.asarray(me.covariance), ranges, rec.odom_increment, rec.odom_cov,
+            )
+        )  # fmt: skip
+        out = sm.solve()
+        return {rid: (sp.pose, sp.cov) for rid, sp in out.items()}
+
+
+def run_leapfrog(
+    cfg: LeapfrogConfig,
+    make_localizer: Callable[[int, tuple[float, float, float]], Localizer] | None = None,
+    observer: StopObserver | None = None,
+) -> LeapfrogResult:
+    """Run one leapfrog traverse (deterministic for ``cfg``)."""
+    return _Harness(cfg, make_localizer, observer).run()

@@ -1,0 +1,134 @@
+"""The harness end to end on a small subset: results files complete and consistent."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from teamd.eval import harness
+from teamd.eval.harness import EvalSettings, run, targets
+from teamd.eval.slam import mrpt_missing
+
+pytestmark = pytest.mark.slow
+
+
+def _settings(tmp: Path, **kw: Any) -> EvalSettings:
+    # The CI subset (EvalSettings.quick_subset), shortened further for the test suite.
+    return EvalSettings.quick_subset(tmp, **{"duration_s": 90.0, "map_checkpoints": 3, **kw})
+
+
+def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None:
+    s = _settings(tmp_path / "eval")
+    md_path = run(s)
+    results = json.loads((s.out_dir / "results.json").read_text())
+    md = md_path.read_text()
+    rows = results["methods"]
+
+    # Every mission of the matrix has its TEAM row, and its outputs on disk.
+    for hz in s.lidar_rates_hz:
+        for est in s.estimators:
+            hit = [r for r in rows if (r["label"], r["lidar_hz"]) == (f"TEAM-{est}", hz)]
+            assert len(hit) == 1
+            key = harness.run_key("corridor", est, "tdma", hz)
+            for name in ("trajectories.csv", "metrics.json", "merged.yaml", "logs/meta.json"):
+                assert (s.out_dir / "runs" / key / name).is_file()
+    slam_rows = [r for r in rows if r["label"].startswith("RBPF-")]
+    if mrpt_missing() is None:
+        # Both particle counts at 5 Hz, the larger one also at 0.1 Hz.
+        got = sorted((r["label"], r["lidar_hz"]) for r in slam_rows)
+        assert got == [("RBPF-1", 5.0), ("RBPF-5", 0.1), ("RBPF-5", 5.0)]
+        assert results["skipped"] == []
+    else:
+        assert slam_rows == []
+        assert "**Skipped:**" in md
+
+    for r in rows:
+        loc = r["loc"]
+        assert 0 <= loc["mean_m"] <= loc["p95_m"] <= loc["max_m"]
+        assert loc["rmse_m"] >= loc["mean_m"] - 1e-12  # RMS ≥ mean
+        curve = r["map_curve"]
+        assert [c["t_s"] for c in curve] == sorted(c["t_s"] for c in curve)
+        assert len(curve) == s.map_checkpoints
+        # Explored area grows as scans are added (a cell may return to log-odds 0, so allow
+        # a small dip between checkpoints).
+        areas = [c["explored_area_m2"] for c in curve]
+        assert all(b >= 0.99 * a for a, b in itertools.pairwise(areas))
+        assert 0 < r["map_final"]["normalised"] <= 1
+        # The table in RESULTS.md shows exactly the number in results.json.
+        assert f"| {int(r['map_final']['absolute_pixel_error'])} |" in md
+
+    # Every figure RESULTS.md links exists, and every figure written is linked.
+    linked = set(re.findall(r"\]\(figures/([^)]+\.png)\)", md))
+    written = {p.name for p in (s.out_dir / "figures").glob("*.png")}
+    assert linked == written
+    assert {"maps_corridor_tdma.png", "loc_error_corridor_tdma.png"} <= written
+    assert (s.out_dir / "figures" / "map_error_corridor_tdma.png").stat().st_size > 1000
+
+    # Targets: one per (target, world, mode) plus the wall time, each with a verdict.
+    names = {t["target"] for t in results["targets"]}
+    assert any(n.startswith("max loc error") for n in names)
+    assert any("CRLB" in n for n in names)
+    for t in results["targets"]:
+        assert t["met"] is None or t["met"] == (t["ratio"] <= t["limit"])
+    assert results["command"] in md
+    assert results["wall_s"]["total"] < 180
+
+
+def test_slam_rows_skip_with_a_reason_when_mrpt_is_absent(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(harness, "mrpt_missing", lambda: "MRPT baseline unavailable: test")
+    s = _settings(tmp_path / "eval", duration_s=30.0, estimators=("ekf",), lidar_rates_hz=(5.0,))
+    md = run(s).read_text()
+    results = json.loads((s.out_dir / "results.json").read_text())
+    assert results["skipped"] == ["MRPT baseline unavailable: test"]
+    assert "> **Skipped:** MRPT baseline unavailable: test" in md
+    assert [r["label"] for r in results["methods"]] == ["TEAM-ekf"]
+    # Without a baseline the comparisons are open, not passed.
+    loc = next(t for t in results["targets"] if t["target"].startswith("max loc error"))
+    assert loc["met"] is None
+
+
+def test_targets_from_hand_made_rows() -> None:
+    def row(label: str, max_m: float, pixels: float, hz: float = 5.0) -> dict[str, Any]:
+        return {
+            "label": label,
+            "world": "corridor",
+            "mode": "tdma",
+            "lidar_hz": hz,
+            "loc": {"max_m": max_m},
+            "map_final": {"absolute_pixel_error": pixels},
+            "crlb": {"ratio": 1.2},
+        }
+
+    results = {
+        "settings": {
+            "lidar_rates_hz": [5.0, 0.1],
+            "slam_particles": [50, 1],
+            "worlds": ["corridor"],
+            "modes": ["tdma"],
+            "quick": False,
+        },
+        "methods": [
+            row("TEAM-ekf", 3.0, 700.0),
+            row("RBPF-50", 6.0, 1000.0),
+            row("TEAM-ekf", 9.0, 1400.0, hz=0.1),
+        ],
+        "cpu": {
+            "corridor-tdma-TEAM-ekf": {"process_scan_ms_mean": 0.5},
+            "corridor-tdma-RBPF-50": {"process_scan_ms_mean": 100.0},
+        },
+        "wall_s": {"total": 900.0},
+    }
+    got = {t["target"]: (t["ratio"], t["met"]) for t in targets(results)}
+    assert got["max loc error TEAM-ekf / RBPF-50"] == (pytest.approx(0.5), True)
+    assert got["map error TEAM-ekf / RBPF-50"] == (pytest.approx(0.7), True)
+    assert got["process-scan CPU TEAM-ekf / RBPF-50"] == (pytest.approx(0.005), True)
+    assert got["map error TEAM-ekf 0.1 Hz / 5 Hz"] == (pytest.approx(2.0), False)
+    assert got["loc RMSE TEAM-ekf / CRLB (≥3 LOS anchors)"] == (pytest.approx(1.2), True)
+    assert got["wall time / limit"] == (pytest.approx(0.5), True)

@@ -1,0 +1,112 @@
+"""`teamd sim` end to end: 4 agents and a sink over loopback Zenoh in `corridor` and `lavatube`.
+
+Each run is :func:`teamd.mission.mission`, exactly what ``teamd sim`` runs, for a few simulated
+minutes at 10x (about 20 s of wall time each). The agents and the sink wait on simulated time,
+so a loaded machine slows a run down rather than changing it, and repeated runs agree closely.
+Measured on a loaded 2-core machine (other suites running), before and after the mission moved
+to simulation-paced time (the later figures, two identical runs, are the binding ones):
+
+========  =========================  =========================  =========================  ========
+world     loc. RMSE (m)              loc. max (m)               map known error            explored
+========  =========================  =========================  =========================  ========
+corridor  0.072 0.087 0.109 | 0.161  0.138 0.260 0.262 | 0.510  0.043 0.078 0.063 | 0.125  40-47 m²
+lavatube  0.148 0.142 0.176 | 0.131  0.489 0.344 0.458 | 0.501  0.046 0.036 0.047 | 0.067  92-97 m²
+========  =========================  =========================  =========================  ========
+
+The bounds allow about 2x the worst figure seen. Explored area is bounded below at about 3/4
+of what was seen: robots that stop driving, or a sink that loses tiles, fall far short.
+The paper's own figure for TEAM in simulation is about 0.2-0.5 m of localisation error.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pytest
+
+from teamd.config import SinkConfig
+from teamd.mapio import read_map_server
+from teamd.mesh import Mesh, loopback_settings
+from teamd.mission import MissionSettings, mission
+from teamd.sink import Sink
+from teamd.tdma_clock import RealClock
+
+
+class Bounds(NamedTuple):
+    duration_s: float
+    rmse_m: float
+    max_m: float
+    known_error: float
+    min_area_m2: float
+
+
+BOUNDS = {
+    "corridor": Bounds(150.0, rmse_m=0.35, max_m=1.0, known_error=0.25, min_area_m2=30.0),
+    "lavatube": Bounds(180.0, rmse_m=0.35, max_m=1.0, known_error=0.15, min_area_m2=70.0),
+}
+
+
+def _dig(d: Any, *path: str) -> Any:
+    for p in path:
+        d = d[p]
+    return d
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", sorted(BOUNDS))
+async def test_four_agents_and_a_sink_localise_and_map(world: str, tmp_path: Path) -> None:
+    b = BOUNDS[world]
+    settings = MissionSettings(
+        world=world, robots=4, duration_s=b.duration_s, speedup=10.0, out_dir=tmp_path,
+        progress=False, write_logs=False,
+    )  # fmt: skip
+    result = await mission(settings)
+    m = result.metrics
+    ids = [str(i) for i in range(4)]
+
+    # localisation against the simulator's truth, every robot and overall
+    loc = m["localization"]
+    assert loc["overall"]["rmse_m"] < b.rmse_m, loc["overall"]
+    for rid in ids:
+        assert loc[rid]["max_m"] < b.max_m, (rid, loc[rid])
+    # the team used UWB fixes, not dead reckoning alone
+    for rid in ids:
+        assert _dig(m, "agents", rid, "counters", "fixes") >= 10, rid
+
+    # the merged map against the ground truth
+    mp = m["map"]
+    assert mp["known_error"] < b.known_error, mp
+    assert mp["explored_area_m2"] > b.min_area_m2, mp
+    assert mp["occupied_precision"] > 0.5, mp
+
+    # the sink got every robot's every tile (pushes, plus the final re-query) and no garbage
+    sink = m["sink"]
+    for rid in ids:
+        assert sink["robots"][rid]["tiles_held"] == m["agents"][rid]["tiles"], rid
+        assert sink["robots"][rid]["alive"], rid
+        # 10 Hz nominal; at 10x the agents' 10 ms sleeps stretch it to ~7 Hz (measured), and a
+        # busy sink coalesces some: a third of nominal still means a steady stream
+        assert sink["robots"][rid]["poses"] > 0.3 * 10.0 * b.duration_s, rid
+    assert sink["drops"] == {}
+    assert sink["map_area_m2"] == pytest.approx(mp["explored_area_m2"])
+
+    # the outputs a user looks at
+    for name in ("merged.yaml", "merged.pgm", "merged.png", "truth.yaml", "metrics.json"):
+        assert (tmp_path / name).is_file(), name
+    rows = list(csv.DictReader((tmp_path / "trajectories.csv").read_text().splitlines()))
+    assert {r["robot"] for r in rows} == set(ids)
+    assert json.loads((tmp_path / "metrics.json").read_text())["world"] == world
+
+    # a sink restarted on the mission's state directory has the very map it wrote
+    cfg = SinkConfig(out_dir=tmp_path, state_dir=tmp_path / "sink-state",
+                     mesh=loopback_settings(None))  # fmt: skip
+    resumed = Sink(cfg, Mesh(cfg.mesh), RealClock())
+    assert resumed.explored_area_m2() == pytest.approx(mp["explored_area_m2"])
+    occupancy, origin = resumed.merged_grid().occupancy_dense(crop=True)
+    written = read_map_server(tmp_path / "merged.yaml")
+    assert np.array_equal(written.occupancy, occupancy)
+    assert written.origin[:2] == pytest.approx(origin)
