@@ -40,12 +40,23 @@ def bench_localizer() -> None:
             r = np.linalg.norm(A - truth, axis=1) + rng.normal(0, 0.03, k)
             cov = np.tile(np.eye(2) * 0.05**2, (k, 1, 1))
             loc = Localizer((10.3, 10.2, 0.0), estimator=est)
-            us = _cpu_us(lambda: loc.update_ranges(A, r, np.full(k, 0.03), 1.0, anchor_cov=cov), 300)
+            sig = np.full(k, 0.03)
+
+            def fix(
+                loc: Localizer = loc,
+                A: np.ndarray = A,
+                r: np.ndarray = r,
+                sig: np.ndarray = sig,
+                cov: np.ndarray = cov,
+            ) -> None:
+                loc.update_ranges(A, r, sig, 1.0, anchor_cov=cov)
+
+            us = _cpu_us(fix, 300)
             print(f"update_ranges {est:5s} k={k}: {us:6.0f} µs CPU per fix")
         loc = Localizer((0.0, 0.0, 0.0), estimator=est)
         state = {"t": 0.0, "x": 0.0}
 
-        def step() -> None:
+        def step(loc: Localizer = loc, state: dict[str, float] = state) -> None:
             state["t"] += 0.05
             state["x"] += 0.01
             loc.predict((state["x"], 0.0, 0.001 * state["t"]), state["t"])

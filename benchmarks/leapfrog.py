@@ -29,7 +29,9 @@ from teamd.sim.leapfrog import LeapfrogConfig, SmootherObserver, drift_params, r
 
 def _noise(var: float) -> OdomNoise:
     # the simulator's wheel model: along σ²/2, turn σ²/sep, drift 2σ²/sep² (sep 0.16 m)
-    return OdomNoise(along_var_per_m=var / 2, turn_var_per_rad=var / 0.16, drift_var_per_m=2 * var / 0.0256)
+    return OdomNoise(
+        along_var_per_m=var / 2, turn_var_per_rad=var / 0.16, drift_var_per_m=2 * var / 0.0256
+    )
 
 
 def main() -> None:
@@ -75,8 +77,10 @@ def main() -> None:
         n = min(len(w) for w in worst)
         W = np.array([w[:n] for w in worst])
         prog = [i * LeapfrogConfig().checkpoint_m for i in range(n)]
-        label = est + (" +sci" if a.intersect and est == "ekf" else "") + (
-            " +smoother" if smooth_ms else ""
+        label = (
+            est
+            + (" +sci" if a.intersect and est == "ekf" else "")
+            + (" +smoother" if smooth_ms else "")
         )
         print(f"\n== {label} ({time.perf_counter() - t0:.0f} s wall)")
         print("progress_m  " + " ".join(f"{p:6.0f}" for p in prog))
@@ -84,7 +88,8 @@ def main() -> None:
         print("p90_m       " + " ".join(f"{v:6.2f}" for v in np.percentile(W, 90, 0)))
         N = np.asarray(nees)
         lo, hi = chi2.ppf([0.025, 0.975], 2 * N.size) / N.size
-        print(f"final worst: median {np.median(final):.2f} m, p90 {np.percentile(final, 90):.2f} m; "
+        p90 = np.percentile(final, 90)
+        print(f"final worst: median {np.median(final):.2f} m, p90 {p90:.2f} m; "
               f"max over run: median {np.median(mx):.2f} m")  # fmt: skip
         print(f"NEES (2-D): mean {N.mean():.2f} (95 % bounds for the mean {lo:.2f}..{hi:.2f}), "
               f"median {np.median(N):.2f}, {np.mean(N > 5.991):.0%} above χ²(2) 95 %")  # fmt: skip

@@ -30,7 +30,7 @@ import numpy as np
 
 from teamd.config import AgentConfig
 from teamd.drive import DriveParams, drive_command
-from teamd.errors import DeviceError, GeometryError, TeamdError, WireError
+from teamd.errors import DeviceError, GeometryError, ScheduleError, TeamdError, WireError
 from teamd.grid import GridConfig, OccupancyGrid
 from teamd.io.base import Lidar, MotorBase, Odometry, RangingRadio, Scan
 from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, trilaterate
@@ -192,6 +192,7 @@ class AgentCounters:
     scans_unsynced: int = 0
     scans_skipped_static: int = 0
     scans_before_init: int = 0
+    unknown_robots: int = 0
     poses_sent: int = 0
     tiles_sent: int = 0
     queries_served: int = 0
@@ -351,6 +352,10 @@ class Agent:
             except WireError as exc:
                 self.drops.count(exc)
                 continue
+            if self.config.team_members and rid not in self._expected:
+                # A token for a robot outside the configured team gets no windows.
+                self.counters.unknown_robots += 1
+                continue
             before = set(self.alive)
             if alive:
                 self.alive.add(rid)
@@ -386,6 +391,11 @@ class Agent:
     # -- initialisation (paper §III-A) --------------------------------------------------------
     async def _own_init_window(self, need_s: float) -> float:
         """Wait for a turn of this robot with at least ``need_s`` left; returns its end."""
+        if need_s > self.config.window_s:
+            raise ScheduleError(
+                f"robot {self.id}: an initialisation step needs {need_s:.2f} s, longer than "
+                f"the {self.config.window_s} s TDMA window"
+            )
         while True:
             sched = self._init_schedule.reform(sorted(self.alive | {self.id}), self.clock.now())
             now = self.clock.now()
@@ -415,10 +425,15 @@ class Agent:
     def _ranging_time_s(self, n: int) -> float:
         return n * self.config.ranging_samples / 20.0 + 0.2
 
+    def _init_need_s(self, n: int) -> float:
+        """Ranging time for n peers, capped at one window: a large team ranges to the peers
+        that fit in the turn (``_range_all`` stops at the window's end)."""
+        return min(self._ranging_time_s(n), self.config.window_s - self.config.buffer_s)
+
     async def _init_frame(self) -> None:
         """Unknown initial positions: range to everyone, share, and build the frame."""
         n_peers = len(self.alive) - 1
-        end_s = await self._own_init_window(self._ranging_time_s(n_peers))
+        end_s = await self._own_init_window(self._init_need_s(n_peers))
         obs = await self._range_all(end_s)
         for peer, mean_m, _, _ in obs:
             self._matrix.add(self.id, peer, mean_m)
@@ -455,7 +470,7 @@ class Agent:
         n_peers = len(self.alive) - 1
         if n_peers < 1:
             return
-        end_s = await self._own_init_window(self._ranging_time_s(n_peers))
+        end_s = await self._own_init_window(self._init_need_s(n_peers))
         me = self.pose.xy
         rb = RangeBias(mode=self.config.range_bias if self.config.range_bias != "off" else "global")
         errs, ses = [], []

@@ -144,7 +144,10 @@ class SinkConfig(_Strict):
     team: str = "team"
     out_dir: Path = Path("teamd-out")
     state_dir: Path | None = None
+    # real seconds between map writes (only when the map changed)
     write_period_s: Annotated[float, Field(gt=0)] = 5.0
+    # a received tile reaches disk within this many seconds (one fsync per batch)
+    persist_period_s: Annotated[float, Field(gt=0)] = 2.0
     status_period_s: Annotated[float, Field(gt=0)] = 1.0
     grid_resolution_m: Annotated[float, Field(gt=0)] = 0.05
     clock: ClockSettings = Field(default_factory=ClockSettings)

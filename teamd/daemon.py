@@ -91,7 +91,7 @@ async def run_sink_daemon(cfg: SinkConfig, *, clock: Clock | None = None) -> int
     clock = clock or make_clock(cfg.clock)
     notifier = Notifier()
     async with Mesh(cfg.mesh) as mesh:
-        sink = Sink(cfg, mesh, clock)
+        sink = Sink(cfg, mesh, clock, persist_period_s=cfg.persist_period_s)
         notifier.ready("sink running")
         try:
             async with asyncio.TaskGroup() as tg:

@@ -23,6 +23,7 @@ from typing import Literal, cast, get_args
 import numpy as np
 import numpy.typing as npt
 
+from teamd import fastcore
 from teamd.errors import ConfigError, GeometryError
 
 log = logging.getLogger(__name__)
@@ -922,6 +923,23 @@ def trilaterate(
     """
     if method not in METHODS:
         raise ValueError(f"unknown trilateration method {method!r}; expected one of {METHODS}")
+    if method in ("wls", "robust"):
+        # the same 2-D fix in C (teamd.fastcore), or None: then the code below decides
+        fast = fastcore.wls2(anchors, ranges, sigmas, prior)
+        n = 0 if fast is None else fast.n_anchors
+        # robust eliminates nothing when the χ² test passes (see _robust_fix)
+        if fast is not None and (method == "wls" or n <= 3 or fast.chi2 <= _chi2_quantile(n - 2)):
+            return Fix(
+                fast.position,
+                fast.covariance,
+                fast.residual_rms_m,
+                tuple(range(n)),
+                method,
+                fast.degenerate,
+                fast.ambiguous,
+                fast.chi2,
+                fast.twin,
+            )
     p = _problem(anchors, ranges, sigmas)
     pr: list[float] | None = None
     if prior is not None:
@@ -1748,10 +1766,11 @@ class _Fusion:
             x += k * (dth / dt - x[3])
             x[2] = _wrap(float(x[2]))
             self.P = P - np.outer(k, P[3])
-            # Joseph form on the independent part: (I − k e₃ᵀ) P_i (I − k e₃ᵀ)ᵀ + k r kᵀ
-            J = np.eye(_NX)
-            J[:, 3] -= k
-            self.Pi = J @ self.Pi @ J.T + r_var * np.outer(k, k)
+            if self.intersect:
+                # Joseph form on the independent part: (I − k e₃ᵀ) P_i (I − k e₃ᵀ)ᵀ + k r kᵀ
+                J = np.eye(_NX)
+                J[:, 3] -= k
+                self.Pi = J @ self.Pi @ J.T + r_var * np.outer(k, k)
             return True
         b, kk = float(x[3]), float(x[4])
         g = 1.0 / (1.0 + kk)
@@ -1771,7 +1790,7 @@ class _Fusion:
         head = n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist + n.gyro_noise_radps**2 * dt
         cc, ss, cs = c * c, s_ * s_, c * s_
         out = []
-        for M in (P, self.Pi):
+        for M in (P, self.Pi) if self.intersect else (P,):
             M = F @ M @ F.T
             # (along, across) rotated into the team frame: R diag(along, across) Rᵀ
             M[0, 0] += along * cc + across * ss
@@ -1781,7 +1800,9 @@ class _Fusion:
             M[2, 2] += head
             M[3, 3] += walk
             out.append(M)
-        self.P, self.Pi = out
+        self.P = out[0]
+        if self.intersect:
+            self.Pi = out[1]
         return False
 
     def innovations(
@@ -1800,20 +1821,22 @@ class _Fusion:
         """Fuse ranges r (m,) to anchors A (m, 2) with noise variances s2 (m,) and anchor
         covariances Ca (m, 2, 2); False (state untouched) if the result is not finite."""
         x0 = self.x.copy()
-        Pd = self.P - self.Pi
         U, _ = _units(x0, A)
         ca = np.einsum("ki,kij,kj->k", U, Ca, U)  # anchor variance along each range
-        # ω: position-variance trace of the one-step update, over a grid (the cost is convex)
-        best_w, best_tr = 1.0, math.inf
-        for w in _OMEGAS if self.intersect else ():
-            Pw = Pd[:2, :2] / w + self.Pi[:2, :2]
-            info = np.linalg.inv(Pw) + (U.T / (ca / (1.0 - w) + s2)) @ U
-            tr = float(np.trace(np.linalg.inv(info)))
-            if tr < best_tr:
-                best_w, best_tr = w, tr
-        w = best_w
-        Pp = Pd / w + self.Pi
-        Rv = ca / (1.0 - w) + s2 if self.intersect else ca + s2
+        if self.intersect:
+            Pd = self.P - self.Pi
+            # ω: position-variance trace of the one-step update over a grid (convex in ω)
+            best_w, best_tr = 0.5, math.inf
+            for w in _OMEGAS:
+                Pw = Pd[:2, :2] / w + self.Pi[:2, :2]
+                info = np.linalg.inv(Pw) + (U.T / (ca / (1.0 - w) + s2)) @ U
+                tr = float(np.trace(np.linalg.inv(info)))
+                if tr < best_tr:
+                    best_w, best_tr = w, tr
+            Pp = Pd / best_w + self.Pi
+            Rv = ca / (1.0 - best_w) + s2
+        else:
+            Pp, Rv = self.P, ca + s2
         m = r.shape[0]
         Hx = np.zeros((m, _NX))
         K = np.zeros((_NX, m))
@@ -1832,10 +1855,12 @@ class _Fusion:
                 break
         IKH = np.eye(_NX) - K @ Hx
         P = IKH @ Pp @ IKH.T + (K * Rv) @ K.T  # Joseph form keeps P symmetric PSD
-        Pi = IKH @ self.Pi @ IKH.T + (K * s2) @ K.T
         if not (np.isfinite(x).all() and np.isfinite(P).all()):
             return False
-        self.x, self.P, self.Pi = x, 0.5 * (P + P.T), 0.5 * (Pi + Pi.T)
+        if self.intersect:
+            Pi = IKH @ self.Pi @ IKH.T + (K * s2) @ K.T
+            self.Pi = 0.5 * (Pi + Pi.T)
+        self.x, self.P = x, 0.5 * (P + P.T)
         self.x[2] = _wrap(float(x[2]))
         return True
 
@@ -2121,7 +2146,11 @@ class Localizer:
         A, r, s = A[ok], r[ok], np.maximum(s[ok], self.min_sigma_m)
         stamp = float(stamp_s)
         if self._fusion is not None:
-            Cs = np.zeros((r.shape[0], 2, 2)) if Ca is None else 0.5 * (Ca[ok] + Ca[ok].swapaxes(1, 2))
+            Cs = (
+                np.zeros((r.shape[0], 2, 2))
+                if Ca is None
+                else 0.5 * (Ca[ok] + Ca[ok].swapaxes(1, 2))
+            )
             return self._update_ekf(A, r, s * s, Cs, stamp)
         var = s * s
         if Ca is not None:

@@ -244,7 +244,7 @@ class _Done(Exception):
     pass
 
 
-async def _step_simulation(sim: Simulation, pace: Clock) -> None:
+async def step_simulation(sim: Simulation, pace: Clock) -> None:
     """Step the physics no faster than ``pace``, one step at a time.
 
     After each step the tasks it woke (agents waiting on simulated time) run before the next
@@ -298,7 +298,7 @@ async def mission(s: MissionSettings) -> MissionResult:
         ]
         pace = ScaledClock(s.speedup)
         clock = SimClock(sim, pace)
-        sink = Sink(sink_cfg, sink_mesh, clock)
+        sink = Sink(sink_cfg, sink_mesh, clock, persist_period_s=sink_cfg.persist_period_s)
         for i, rid in enumerate(ids):
             st = starts[rid]
             cfg = AgentConfig(
@@ -347,7 +347,7 @@ async def mission(s: MissionSettings) -> MissionResult:
 
         try:
             async with asyncio.TaskGroup() as tg:
-                tg.create_task(_step_simulation(sim, pace), name="simulation")
+                tg.create_task(step_simulation(sim, pace), name="simulation")
                 tg.create_task(sink.run(), name="sink")
                 for a in agents:
                     tg.create_task(a.run(), name=f"agent-{a.id}")

@@ -16,7 +16,8 @@ stands and serves as an anchor). Factors, each a residual whitened by its own co
   team frame and stands in for the stops that slid out of the window.
 
 Solved by :func:`scipy.optimize.least_squares` (trust-region reflective, analytic Jacobian
-assembled from sparse blocks, Huber loss so a biased NLOS range that survived the robots' gates costs linearly).
+assembled from sparse blocks, Huber loss so a biased NLOS range that survived the robots'
+gates costs linearly).
 The covariance of each robot's newest pose is the (d, d) block of (JᵀJ)⁻¹ at the solution.
 
 Where it runs: at the sink. It needs every robot's ranges and odometry (``RangesMsg``), which
@@ -214,7 +215,9 @@ class TeamSmoother:
                 inc = np.asarray(node.stop.odom_increment, dtype=np.float64)
                 odoms.append((col[prev[rid]], col[nid], inc, W))
             elif rid in prev:
-                priors.append((col[nid], node.x.copy(), _inv_chol(node.cov * s.prior_inflation, 1e-10)))
+                priors.append(
+                    (col[nid], node.x.copy(), _inv_chol(node.cov * s.prior_inflation, 1e-10))
+                )
             if rid not in first:
                 first[rid] = nid
                 priors.append(
@@ -247,8 +250,8 @@ class TeamSmoother:
             return out
 
         def jac(z: FloatArray) -> FloatArray:
-            rows: list[FloatArray] = []
-            cols: list[FloatArray] = []
+            rows: list[npt.NDArray[np.intp]] = []
+            cols: list[npt.NDArray[np.intp]] = []
             vals: list[FloatArray] = []
             k = len(ranges)
             if k:
@@ -260,7 +263,7 @@ class TeamSmoother:
                 rows += [rk, rk, rk, rk]
                 cols += [ri, ri + 1, rj, rj + 1]
                 vals += [ux, uy, -ux, -uy]
-            for a, b, inc, W in odoms:
+            for a, b, _, W in odoms:
                 Ja, Jb = _rel_jac(z[a : a + 3], z[b : b + 3])
                 blk = np.concatenate((W @ Ja, W @ Jb), axis=1)  # (3, 6)
                 rr3 = np.repeat(np.arange(k, k + 3), 6)
@@ -332,8 +335,6 @@ def _rel_err(a: FloatArray, b: FloatArray, inc: FloatArray) -> FloatArray:
 def _rel_jac(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
-    Ja = np.array(
-        [[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy], [0.0, 0.0, -1.0]]
-    )
+    Ja = np.array([[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy], [0.0, 0.0, -1.0]])
     Jb = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     return Ja, Jb

@@ -41,8 +41,7 @@ def test_map_export_yaml_to_png(tmp_path: Path) -> None:
 def test_map_export_state_dir_to_yaml(tmp_path: Path) -> None:
     g = _room_grid()
     store = TileStore(tmp_path / "state")
-    for key in sorted(g.tiles):
-        store.save(3, key, g.version(key), g.encode_tile(key))
+    store.append([(3, key, g.version(key), g.encode_tile(key)) for key in sorted(g.tiles)])
     res = runner.invoke(app, ["map", "export", str(tmp_path / "state"), str(tmp_path / "out.yaml")])
     assert res.exit_code == 0, res.output
     exported = read_map_server(tmp_path / "out.yaml")

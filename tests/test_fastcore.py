@@ -60,7 +60,9 @@ def test_kernel_is_built_where_a_compiler_exists() -> None:
 
 
 def test_environment_switch_turns_the_kernel_off() -> None:
-    code = "import teamd.fastcore as f; print(f.AVAILABLE, f.wls2([[0, 0], [1, 0], [0, 1]], [1, 1, 1]))"
+    code = (
+        "import teamd.fastcore as f; print(f.AVAILABLE, f.wls2([[0, 0], [1, 0], [0, 1]], [1] * 3))"
+    )
     env = {**os.environ, "TEAMD_FASTCORE": "0"}
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
@@ -86,8 +88,10 @@ def _assert_same_fix(fast: Fix, ref: Fix) -> None:
     else:
         assert fast.twin is not None
         np.testing.assert_allclose(fast.twin, ref.twin, rtol=0, atol=1e-9)
-    assert fast.position.dtype == np.float64 and fast.position.shape == (2,)
-    assert fast.covariance.shape == (2, 2) and fast.position.flags.writeable
+    assert fast.position.dtype == np.float64
+    assert fast.position.shape == ref.position.shape
+    assert fast.covariance.shape == ref.covariance.shape
+    assert fast.position.flags.writeable
 
 
 def _compare(
@@ -98,13 +102,17 @@ def _compare(
     fast = _outcome(trilaterate, anchors, ranges, sigmas, method, prior)
     raw = fastcore.wls2(anchors, ranges, sigmas, prior)
     if isinstance(ref, GeometryError):
-        assert isinstance(fast, GeometryError) and str(fast) == str(ref)
+        assert isinstance(fast, GeometryError)
+        assert str(fast) == str(ref)
         assert raw is None, "the kernel accepted an input the Python path rejects"
     else:
         assert isinstance(fast, Fix), fast
         _assert_same_fix(fast, ref)
         if raw is not None:
-            _assert_same_fix(_as_fix(raw, ref.method), ref)
+            wls = ref
+            if method != "wls":
+                wls = _reference(trilaterate, anchors, ranges, sigmas, "wls", prior)
+            _assert_same_fix(_as_fix(raw, "wls"), wls)
     return ref, raw
 
 
@@ -158,7 +166,8 @@ def test_wls_matches_python_on_random_geometry(problem: tuple[Any, ...], method:
     if isinstance(ref, Fix) and not ref.degenerate:
         # the kernel declines only inputs the Python path rejects or flags degenerate
         assert raw is not None
-        assert 1 <= raw.iterations <= 20 and raw.n_anchors == len(ranges)
+        assert 1 <= raw.iterations <= 20
+        assert raw.n_anchors == len(ranges)
 
 
 @needs_kernel
@@ -173,10 +182,15 @@ def test_mirror_twin_is_resolved_by_the_prior_as_in_python() -> None:
     truth = np.array([3.0, 2.5])
     ranges = np.linalg.norm(anchors - truth, axis=1)
     _, raw = _compare(anchors, ranges)
-    assert raw is not None and raw.ambiguous and raw.degenerate and raw.twin is not None
+    assert raw is not None
+    assert raw.ambiguous
+    assert raw.degenerate
+    assert raw.twin is not None
     for prior, want in (([3.0, 2.0], truth[1]), ([3.0, -2.0], -truth[1])):
         _, raw = _compare(anchors, ranges, None, prior)
-        assert raw is not None and not raw.ambiguous and not raw.degenerate
+        assert raw is not None
+        assert not raw.ambiguous
+        assert not raw.degenerate
         assert raw.position[1] == pytest.approx(want, abs=0.2)
 
 
@@ -187,7 +201,8 @@ def test_exact_ranges_recover_the_point_in_c() -> None:
     raw = fastcore.wls2(anchors, np.linalg.norm(anchors - point, axis=1))
     assert raw is not None
     np.testing.assert_allclose(raw.position, point, atol=1e-9)
-    assert raw.residual_rms_m < 1e-9 and raw.chi2 < 1e-12
+    assert raw.residual_rms_m < 1e-9
+    assert raw.chi2 < 1e-12
 
 
 _GOOD_A = [[0.0, 0.0], [10.0, 0.0], [0.0, 8.0], [9.0, 9.0]]
@@ -229,9 +244,13 @@ def test_degenerate_and_invalid_input_behave_as_python(
 @needs_kernel
 def test_rejected_inputs_raise_the_python_error() -> None:
     ref, raw = _compare(_GOOD_A, [5.0, math.nan, 6.0, 8.0])
-    assert isinstance(ref, GeometryError) and "range 1 is nan" in str(ref) and raw is None
+    assert isinstance(ref, GeometryError)
+    assert "range 1 is nan" in str(ref)
+    assert raw is None
     ref, raw = _compare([[1, 1], [1, 1], [1, 1], [4, 5]], _GOOD_R)
-    assert isinstance(ref, GeometryError) and "coincide" in str(ref) and raw is None
+    assert isinstance(ref, GeometryError)
+    assert "coincide" in str(ref)
+    assert raw is None
 
 
 @needs_kernel
@@ -240,7 +259,9 @@ def test_far_solution_keeps_pythons_degenerate_flag() -> None:
     anchors = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3], [0.3, 0.3]])
     point = np.array([2e3, 1e3])
     ref, raw = _compare(anchors, np.linalg.norm(anchors - point, axis=1), 0.5)
-    assert isinstance(ref, Fix) and ref.degenerate and raw is None
+    assert isinstance(ref, Fix)
+    assert ref.degenerate
+    assert raw is None
 
 
 @needs_kernel
@@ -276,7 +297,8 @@ def test_more_anchors_than_the_kernel_holds_fall_back() -> None:
     A = rng.uniform(-10, 10, (fastcore.MAX_ANCHORS + 1, 2))
     r = np.linalg.norm(A - [1.0, 2.0], axis=1)
     ref, raw = _compare(A, r)
-    assert raw is None and isinstance(ref, Fix)
+    assert raw is None
+    assert isinstance(ref, Fix)
     ref, raw = _compare(A[:-1], r[:-1])
     assert raw is not None
 
@@ -313,7 +335,8 @@ def _traced_by_kernel(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 def _assert_same_cells(fast: ScanCells, ref: ScanCells) -> None:
     assert fast.counts == ref.counts
     assert fast.origin_cell == ref.origin_cell
-    assert fast.codes.dtype == np.uint8 and fast.codes.shape == ref.codes.shape
+    assert fast.codes.dtype == np.uint8
+    assert fast.codes.shape == ref.codes.shape
     np.testing.assert_array_equal(fast.codes, ref.codes)
 
 
@@ -321,7 +344,8 @@ def _both(*args: Any, **kwargs: Any) -> tuple[Any, Any]:
     ref = _outcome(_reference, trace_scan, *args, **kwargs)
     fast = _outcome(trace_scan, *args, **kwargs)
     if isinstance(ref, GeometryError):
-        assert isinstance(fast, GeometryError) and str(fast) == str(ref)
+        assert isinstance(fast, GeometryError)
+        assert str(fast) == str(ref)
     else:
         _assert_same_cells(fast, ref)
     return fast, ref
@@ -353,13 +377,21 @@ def test_trace_matches_numpy_on_random_scans(
     angles = np.linspace(-math.pi, math.pi, ranges.size, endpoint=False)
     with pytest.MonkeyPatch.context() as mp:
         calls = _traced_by_kernel(mp)
-        _both((x, y, th), ranges, angles, resolution_m=resolution, max_range_m=3.5,
-              min_range_m=min_range)
-    assert all(calls)
+        _both(
+            (x, y, th),
+            ranges,
+            angles,
+            resolution_m=resolution,
+            max_range_m=3.5,
+            min_range_m=min_range,
+        )
+    assert calls in ([], [False, True])  # the reference declined, then the kernel traced
 
 
 @needs_kernel
-@pytest.mark.parametrize("theta", [0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, -3 * math.pi / 4])
+@pytest.mark.parametrize(
+    "theta", [0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, -3 * math.pi / 4]
+)
 @pytest.mark.parametrize("start", [(0.0, 0.0), (0.05, -0.1), (1.025, 2.025), (-0.0, 3.0)])
 def test_axis_and_diagonal_beams_through_corners(theta: float, start: tuple[float, float]) -> None:
     angles = np.array([0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, 3 * math.pi / 4])
@@ -390,10 +422,12 @@ def test_integrated_grid_is_identical_and_occupied_wins() -> None:
         ranges[rng.random(360) < 0.1] = math.inf
         fast_grid.integrate_scan(pose, ranges, angles, 3.5, 0.12)
         _reference(ref_grid.integrate_scan, pose, ranges, angles, 3.5, 0.12)
-    assert fast_grid.same_cells(ref_grid) and fast_grid.beam_counts == ref_grid.beam_counts
+    assert fast_grid.same_cells(ref_grid)
+    assert fast_grid.beam_counts == ref_grid.beam_counts
     # a wall hit by one beam stays occupied though another beam of the scan crosses it
-    cells = trace_scan((0.01, 0.01, 0.0), [1.0, 2.0], [0.0, 0.0], resolution_m=0.05,
-                       max_range_m=3.5)
+    cells = trace_scan(
+        (0.01, 0.01, 0.0), [1.0, 2.0], [0.0, 0.0], resolution_m=0.05, max_range_m=3.5
+    )
     ci = 20 - cells.origin_cell[0]
     assert cells.codes[-cells.origin_cell[1], ci] == grid.CODE_OCCUPIED
 
@@ -412,6 +446,7 @@ def test_kernel_input_errors_name_the_problem() -> None:
     with pytest.raises(ValueError, match="too large"):
         fastcore.trace_cells(0.5, 0.5, np.array([3e6, 0.0, 0.0]), dv, hit)
     cmin, rmin, codes = fastcore.trace_cells(0.5, 0.5, du, dv, hit) or (0, 0, None)
-    assert (cmin, rmin) == (-1, -1) and codes is not None
+    assert (cmin, rmin) == (-1, -1)
+    assert codes is not None
     np.testing.assert_array_equal(codes, [[0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 0]])
     assert codes.flags.writeable

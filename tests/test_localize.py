@@ -625,3 +625,96 @@ def test_reset_and_pose_is_read_only() -> None:
         pose.covariance[0, 0] = 1.0
     with pytest.raises(ConfigError):
         loc.reset((0.0, math.nan, 0.0), np.eye(3), 0.0)
+
+
+# --- fusing estimator (ekf): drift-bounded cooperative localisation ---------------------------
+
+
+def _ring_anchors(k: int = 4, radius: float = 4.0) -> np.ndarray:
+    ang = np.linspace(0.0, 2.0 * math.pi, k, endpoint=False) + 0.2
+    return np.stack((radius * np.cos(ang), radius * np.sin(ang)), 1)
+
+
+def test_ekf_known_motion_and_exact_ranges_recover_the_truth() -> None:
+    anchors = _ring_anchors()
+    loc = Localizer((0.0, 0.0, 0.0), estimator="ekf", initial_cov=np.diag([1e-4, 1e-4, 1e-4]))
+    truth = np.zeros(3)
+    loc.predict((0.0, 0.0, 0.0), 0.0)
+    for i in range(1, 41):  # an arc at 0.2 m/s, exact odometry, exact ranges every second
+        truth += (0.01 * math.cos(truth[2]), 0.01 * math.sin(truth[2]), 0.005)
+        loc.predict(tuple(truth), 0.05 * i)
+        if i % 20 == 0:
+            r = np.linalg.norm(anchors - truth[:2], axis=1)
+            loc.update_ranges(anchors, r, np.full(4, 0.02), 0.05 * i)
+    est = loc.pose
+    assert math.hypot(est.x_m - truth[0], est.y_m - truth[1]) < 1e-3
+    assert abs(math.remainder(est.theta_rad - truth[2], 2 * math.pi)) < 1e-3
+    assert loc.counters["fixes"] == 2
+
+
+def test_ekf_inflated_anchor_covariance_lowers_its_weight() -> None:
+    anchors = _ring_anchors()
+    truth = np.array([0.4, -0.3])
+    r = np.linalg.norm(anchors - truth, axis=1)
+    wrong = anchors.copy()
+    wrong[0] += (0.25, 0.0)  # this anchor's published position is 0.25 m off
+    errs = []
+    for var in (1e-4, 0.25):
+        cov = np.tile(np.eye(2) * 1e-4, (4, 1, 1))
+        cov[0] = np.eye(2) * var
+        loc = Localizer((0.4, -0.3, 0.0), estimator="ekf", initial_cov=np.eye(3) * 1.0)
+        est = loc.update_ranges(wrong, r, np.full(4, 0.02), 1.0, anchor_cov=cov)
+        errs.append(float(np.linalg.norm(est.xy - truth)))
+    assert errs[1] < 0.2 * errs[0]
+    assert errs[0] > 0.05
+
+
+def test_ekf_rejects_an_nlos_range_on_its_innovation() -> None:
+    anchors = _ring_anchors(5)
+    truth = np.array([0.5, 0.2])
+    r = np.linalg.norm(anchors - truth, axis=1)
+    r[2] += 0.8  # NLOS: a positive bias far outside the predicted spread
+    loc = Localizer((0.52, 0.21, 0.0), estimator="ekf", initial_cov=np.diag([4e-4, 4e-4, 1e-3]))
+    est = loc.update_ranges(anchors, r, np.full(5, 0.03), 1.0)
+    assert loc.counters["gated_ranges"] == 1
+    assert np.linalg.norm(est.xy - truth) < 0.03
+    plain = Localizer((0.52, 0.21, 0.0), estimator="ekf", gate_chi2=1e9)
+    bad = plain.update_ranges(anchors, r, np.full(5, 0.03), 1.0)
+    assert np.linalg.norm(bad.xy - truth) > 0.1
+
+
+def test_ekf_estimates_gyro_bias_standing_still() -> None:
+    bias = math.radians(0.05)
+    loc = Localizer((1.0, 2.0, 0.3), estimator="ekf")
+    for i in range(1201):  # 60 s standing, odometry heading drifting by the bias alone
+        loc.predict((0.0, 0.0, bias * 0.05 * i), 0.05 * i)
+    assert loc.gyro_bias_radps == pytest.approx(bias, rel=0.02)
+    assert loc.pose.theta_rad == pytest.approx(0.3, abs=1e-4)
+    assert loc.counters["zupts"] == 1200
+
+
+def test_mark_stop_returns_the_corrected_motion_and_a_growing_covariance() -> None:
+    loc = Localizer((0.0, 0.0, 0.0), estimator="ekf")
+    loc.predict((0.0, 0.0, 0.0), 0.0)
+    loc.mark_stop()
+    for i in range(1, 101):  # 1 m straight along the odometry x axis
+        loc.predict((0.01 * i, 0.0, 0.0), 0.05 * i)
+    inc, cov = loc.mark_stop()
+    assert inc == pytest.approx((1.0, 0.0, 0.0), abs=1e-9)
+    assert cov[1, 1] > 0.0
+    assert cov[2, 2] == pytest.approx(OdomNoise().drift_var_per_m, rel=1e-6)
+    assert loc.mark_stop()[0] == (0.0, 0.0, 0.0)
+
+
+def test_ekf_intersection_is_never_more_confident_than_plain() -> None:
+    anchors = _ring_anchors()
+    truth = np.array([0.3, 0.1])
+    r = np.linalg.norm(anchors - truth, axis=1)
+    cov = np.tile(np.eye(2) * 0.01, (4, 1, 1))
+    out = []
+    for intersect in (False, True):
+        loc = Localizer((0.3, 0.1, 0.0), estimator="ekf", intersect=intersect)
+        for t in range(5):  # the same anchors five times: their errors are not independent
+            est = loc.update_ranges(anchors, r, np.full(4, 0.03), float(t), anchor_cov=cov)
+        out.append(float(np.trace(est.covariance[:2, :2])))
+    assert out[1] > 2.0 * out[0]

@@ -29,7 +29,7 @@ from teamd.agent import Agent, AgentDevices
 from teamd.config import AgentConfig, SimDevices, SinkConfig
 from teamd.grid import MergedGrid
 from teamd.mesh import Mesh, Overflow, free_tcp_port, loopback_settings
-from teamd.mission import _step_simulation
+from teamd.mission import step_simulation
 from teamd.sim.clock import SimClock
 from teamd.sim.simulation import Simulation
 from teamd.sim.world import load_world
@@ -189,7 +189,7 @@ async def team(
         def spawn(name: str, coro: Coroutine[Any, Any, None]) -> None:
             tasks[name] = asyncio.create_task(coro, name=name)
 
-        spawn("simulation", _step_simulation(sim, pace))
+        spawn("simulation", step_simulation(sim, pace))
         spawn("sink", sink.run())
         for rid, agent in agents.items():
             spawn(f"agent-{rid}", agent.run())

@@ -92,7 +92,9 @@ class LeapfrogConfig:
 
     def __post_init__(self) -> None:
         if self.n_robots < 4:
-            raise ConfigError(f"leapfrog needs >= 4 robots (3 anchors + 1 mover), got {self.n_robots}")
+            raise ConfigError(
+                f"leapfrog needs >= 4 robots (3 anchors + 1 mover), got {self.n_robots}"
+            )
         for name in ("progress_m", "ahead_m", "lane_m", "checkpoint_m", "physics_dt_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -260,7 +262,9 @@ def _route_for(world: World) -> _Route:
     starts = world.scenario.robots
     cx = float(np.mean([r.x_m for r in starts]))
     cy = float(np.mean([r.y_m for r in starts]))
-    pts: list[tuple[float, float]] = [(cx - 1.0 * math.cos(r0.theta_rad), cy - 1.0 * math.sin(r0.theta_rad))]
+    pts: list[tuple[float, float]] = [
+        (cx - 1.0 * math.cos(r0.theta_rad), cy - 1.0 * math.sin(r0.theta_rad))
+    ]
     pts += list(r0.waypoints)
     last = pts[-1]
     h = r0.target_heading_rad
@@ -301,7 +305,9 @@ class _Harness:
         self.sight = _SightLines(world)
         # UWB noise streams of the harness's own (the simulator's are private), one per robot
         self.uwb_rng = {
-            r.robot_id: np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(r.robot_id, 7)))
+            r.robot_id: np.random.default_rng(
+                np.random.SeedSequence(cfg.seed, spawn_key=(r.robot_id, 7))
+            )
             for r in starts
         }
         self.ids = list(self.sim.robot_ids)
@@ -436,7 +442,9 @@ class _Harness:
         pose = me.pose
         A = np.array([self.loc[o[0]].pose.xy for o in obs])
         Ca = np.array([np.asarray(self.loc[o[0]].pose.covariance)[:2, :2] for o in obs])
-        ranges = np.array([self._compensated(o[1], o[4], stamp, A[i], pose) for i, o in enumerate(obs)])
+        ranges = np.array(
+            [self._compensated(o[1], o[4], stamp, A[i], pose) for i, o in enumerate(obs)]
+        )
         sig = np.array([max(o[2], _MIN_SIGMA_M) / math.sqrt(max(o[3], 1)) for o in obs])
         c0 = time.process_time()
         me.update_ranges(A, ranges, sig, stamp, anchor_cov=Ca, moving=moving)
@@ -544,7 +552,10 @@ class _Harness:
                 res.errors_m.append(errs)
                 res.worst_err_m.append(max(errs))
                 next_cp += cfg.checkpoint_m
-            if progress >= cfg.progress_m or max(self._s_true(r) for r in self.ids) >= self.route.length_m - 1.5:
+            if (
+                progress >= cfg.progress_m
+                or max(self._s_true(r) for r in self.ids) >= self.route.length_m - 1.5
+            ):
                 break
         res.hops = hop
         res.sim_time_s = self.sim.t_s
