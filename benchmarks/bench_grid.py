@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from teamd import fastcore
 from teamd.grid import MergedGrid, OccupancyGrid
 
 ANGLES = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
@@ -152,7 +153,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=1000)
     args = parser.parse_args()
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, numpy {np.__version__}")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, numpy {np.__version__}, "
+        f"compiled kernels {fastcore.AVAILABLE} (TEAMD_FASTCORE=0 for the numpy path)"
+    )
     bench_scans(args.repeats)
     bench_tiles(args.repeats)
 

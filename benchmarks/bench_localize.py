@@ -18,6 +18,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from teamd import fastcore
 from teamd.localize import Localizer, OdomNoise, crlb, trilaterate, trilaterate_batch
 
 SIGMA_M = 0.1 / math.sqrt(10)  # paper: 10 cm per sample, 10 samples averaged
@@ -195,6 +196,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     args = ap.parse_args()
+    print(f"compiled kernels {fastcore.AVAILABLE} (TEAMD_FASTCORE=0 for the Python path)")
     bench_single(args.quick)
     bench_batch(args.quick)
     bench_accuracy(args.quick)

@@ -18,7 +18,7 @@ def demote(text: str) -> str:
 parts = [Path("docs/README_top.md"), Path("docs/README_robots.md"), Path("docs/README_status.md")]
 doc = "\n".join(p.read_text() for p in parts) + "\n## Reference\n\n"
 for name in ["localize", "grid", "tdma_clock", "world", "sim", "lds", "pozyx_opencr",
-             "wire_mesh", "team", "hil", "eval"]:
+             "wire_mesh", "team", "hil", "eval", "drift", "fastcore"]:
     p = Path("docs/pending") / f"{name}.md"
     if p.exists():
         doc += demote(p.read_text()) + "\n"

@@ -272,6 +272,7 @@ class Agent:
         self._pose_seq = 0
         self._window = 0
         self._odom_origin: tuple[float, float, float] | None = None
+        self._last_stop_window: int | None = None
         self.drive = DriveParams(max_v_mps=devices.base.max_v_mps)
         self._waypoint = 0
 
@@ -622,6 +623,7 @@ class Agent:
         if not self.heading_known:
             await self._init_heading()
         self.ready = True
+        self.localizer.mark_stop()  # the first odometry edge starts at this stop
         while True:
             # The timer re-reads the schedule when membership re-forms it, so a slot handed
             # over from a robot that just died is taken at once, not a window later.
@@ -782,6 +784,18 @@ class Agent:
         else:
             self.counters.fallbacks += 1
         self.history.append(stamp, (est.x_m, est.y_m, est.theta_rad))
+        # At the first round after the drive stopped, the odometry motion since the previous
+        # stop goes with the ranges: an SE(2) edge for the team smoother (teamd.smoother).
+        odom: dict[str, object] = {}
+        if not self.moving and self._last_stop_window != self._window:
+            inc, ocov = self.localizer.mark_stop()
+            if self._last_stop_window is not None:
+                odom = {
+                    "odom_increment": inc,
+                    "odom_cov": [float(c) for c in np.asarray(ocov).reshape(9)],
+                    "odom_from_window": self._last_stop_window,
+                }
+            self._last_stop_window = self._window
         msg = RangesMsg(
             robot=self.id,
             t=stamp,
@@ -794,6 +808,7 @@ class Agent:
             y=est.y_m,
             theta=est.theta_rad,
             cov=[float(c) for c in np.asarray(est.covariance, dtype=np.float64).reshape(9)],
+            **odom,
         )
         self.mesh.put(self.keys.ranges(self.id), encode(msg))
 
