@@ -37,6 +37,7 @@ from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, t
 from teamd.mesh import Mesh, Overflow, Query
 from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
 from teamd.teaminit import RangeMatrix, heading_and_handedness
+from teamd.tilestore import TileStore
 from teamd.wire import (
     DropCounter,
     Keys,
@@ -241,6 +242,13 @@ class Agent:
         self.init_frame: dict[int, tuple[float, float]] | None = None
         self.init_heading_rad: float | None = None
         self.grid = OccupancyGrid(GridConfig(resolution_m=config.grid_resolution_m))
+        # The robot's own map survives a restart (systemd Restart=on-failure): tiles resume at
+        # their saved versions, so the sink, which ignores versions it holds, takes the new ones.
+        self._store = TileStore(config.state_dir / "map") if config.state_dir else None
+        if self._store is not None:
+            for robot, tkey, version, data in self._store.load():
+                if robot == self.id:
+                    self.grid.restore_tile(tkey, data, version)
         self.history = PoseHistory()
         # Raw wheel odometry (its own frame): displacements over a ranging round come from
         # here, free of the jumps fixes put into the estimate's history.
@@ -893,9 +901,14 @@ class Agent:
         period = 1.0 / self.config.map_rate_hz
         while True:
             await self.clock.sleep(period)
+            batch = []
             for tkey in sorted(self.grid.pop_dirty()):
-                self.mesh.put(self.keys.tile(self.id, *tkey), encode(self.tile_msg(tkey)))
+                msg = self.tile_msg(tkey)
+                self.mesh.put(self.keys.tile(self.id, *tkey), encode(msg))
                 self.counters.tiles_sent += 1
+                batch.append((self.id, tkey, msg.version, msg.data))
+            if self._store is not None and batch:
+                await asyncio.to_thread(self._store.append, batch)
 
     async def _map_queryable(self) -> None:
         async def handle(query: Query) -> list[tuple[str, bytes]]:

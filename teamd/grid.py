@@ -617,6 +617,15 @@ class OccupancyGrid:
         self._touch(key)
         return True
 
+    def restore_tile(self, key: TileKey, data: bytes, version: int) -> None:
+        """Put back a tile saved with ``encode_tile`` at its saved ``version`` (a restarting
+        robot resumes its map, and its versions keep growing past what a sink already holds)."""
+        if version < 0:
+            raise GeometryError(f"tile version must be >= 0, got {version}")
+        self._tiles[key] = self._checked_tile(self.decode_tile(data, self._config.tile_cells))
+        self._versions[key] = max(version, self._versions.get(key, 0))
+        self._dirty.discard(key)
+
     def _touch(self, key: TileKey) -> None:
         self._versions[key] = self._versions.get(key, 0) + 1
         self._dirty.add(key)

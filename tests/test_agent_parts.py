@@ -155,3 +155,37 @@ def test_pose_history_wraps_heading() -> None:
     got = h.at(0.5, 1.0)
     assert got is not None
     assert abs(math.atan2(math.sin(got[2]), math.cos(got[2]))) == pytest.approx(math.pi, abs=1e-9)
+
+
+def test_agent_resumes_its_map_and_versions_after_a_restart(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from typing import Any, cast
+
+    from teamd.agent import Agent, AgentDevices
+    from teamd.config import AgentConfig
+    from teamd.grid import GridConfig, OccupancyGrid
+    from teamd.tdma_clock import ManualClock
+    from teamd.tilestore import TileStore
+
+    g = OccupancyGrid(GridConfig())
+    angles = np.deg2rad(np.arange(360.0))
+    for _ in range(3):  # versions > 1
+        g.integrate_scan((0.0, 0.0, 0.0), np.full(360, 2.0), angles, max_range=3.5)
+    TileStore(tmp_path / "map").append(
+        [(5, k, g.version(k), g.encode_tile(k)) for k in sorted(g.tiles)]
+        + [(6, (0, 0), 99, g.encode_tile(next(iter(g.tiles))))]  # another robot's: ignored
+    )
+    cfg = AgentConfig(robot_id=5, initial_pose=(0.0, 0.0, 0.0), state_dir=tmp_path)
+    from teamd.sim.simulation import Simulation
+    from teamd.sim.world import load_world
+
+    sim = Simulation(load_world("corridor"), n_robots=1)
+    none = cast(Any, None)  # the constructor only stores the session
+    agent = Agent(cfg, AgentDevices(sim.radio(0), sim.lidar(0), sim.base(0)), none, ManualClock())
+    assert sorted(agent.grid.tiles) == sorted(g.tiles)
+    for k in g.tiles:
+        assert agent.grid.version(k) == g.version(k) >= 3
+        assert np.array_equal(agent.grid.tiles[k], g.tiles[k])
+    assert agent.grid.pop_dirty() == set()  # restored tiles are not re-sent as changes
+    k0 = next(iter(g.tiles))
+    agent.grid.integrate_scan((0.5, 0.0, 0.0), np.full(360, 1.0), angles, max_range=3.5)
+    assert agent.grid.version(k0) > g.version(k0)
