@@ -28,8 +28,8 @@ another beam of the same scan. Readings:
 * ``min_range <= r < max_range`` (finite, > 0): a hit; free up to, occupied at the endpoint.
 * ``r >= max_range``, ``+inf`` or NaN (no return, REP 117 and ``teamd.io.base.Scan``): free
   space is cleared out to ``max_range``; nothing is marked occupied.
-* ``r < min_range``, zero, negative, ``-inf``, or a non-finite angle: skipped and counted in
-  :attr:`OccupancyGrid.beam_counts` (garbage must not clear space).
+* ``r < min_range`` (or below 1 µm), zero, negative, ``-inf``, or a non-finite angle: skipped
+  and counted in :attr:`OccupancyGrid.beam_counts` (garbage must not clear space).
 
 Because the per-scan sets are unions over beams, tracing parts of a scan and applying the
 union of the parts is identical to integrating the whole scan (:meth:`ScanCells.union`).
@@ -92,6 +92,9 @@ CODE_OCCUPIED = 2
 UNKNOWN = mapio.UNKNOWN
 FREE = mapio.FREE
 OCCUPIED = mapio.OCCUPIED
+
+
+_MIN_HIT_M = 1e-6
 
 
 def log_odds_to_probability(log_odds: npt.ArrayLike) -> FloatArray:
@@ -292,7 +295,9 @@ def trace_scan(
         raise GeometryError(f"max_range {max_range_m} m spans too many {resolution_m} m cells")
 
     # Comparisons with NaN are False, so NaN lands in neither class below without a warning.
-    hit = (ranges >= max(min_range_m, np.finfo(np.float64).tiny)) & (ranges < max_range_m)
+    # A hit closer than a micrometre is no LiDAR reading, and its slopes would overflow the
+    # scan window: such beams are skipped like r < min_range.
+    hit = (ranges >= max(min_range_m, _MIN_HIT_M)) & (ranges < max_range_m)
     no_return = np.isnan(ranges) | (ranges >= max_range_m)
     if not np.isfinite(angles).all():
         good_angle = np.isfinite(angles)
