@@ -23,7 +23,7 @@ import bisect
 import logging
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +41,7 @@ from teamd.tilestore import TileStore
 from teamd.wire import (
     DropCounter,
     Keys,
+    Message,
     PoseMsg,
     RangeObs,
     RangesMsg,
@@ -48,6 +49,7 @@ from teamd.wire import (
     TileRequest,
     decode,
     encode,
+    try_decode,
 )
 
 log = logging.getLogger(__name__)
@@ -322,36 +324,26 @@ class Agent:
             await self._safe_stop()
 
     # -- radio receive (Algorithm 1 line 3) ---------------------------------------------------
-    async def _radio_receive(self) -> None:
-        sub = self.mesh.subscribe(
-            self.keys.all_poses(), maxsize=256, overflow=Overflow.LATEST_PER_KEY
-        )
+    async def _valid_messages(self, key_expr: str, overflow: Overflow) -> AsyncIterator[Message]:
+        """Decoded messages on ``key_expr``; invalid ones are dropped and counted by reason."""
+        sub = self.mesh.subscribe(key_expr, maxsize=256, overflow=overflow)
         async with sub:
             async for sample in sub:
-                try:
-                    msg = decode(sample.key, sample.payload, self.keys)
-                except WireError as exc:
-                    self.drops.count(exc)
-                    continue
-                if not isinstance(msg, PoseMsg) or msg.robot == self.id:
-                    continue
+                msg = try_decode(sample.key, sample.payload, self.keys, self.drops)
+                if msg is not None:
+                    yield msg
+
+    async def _radio_receive(self) -> None:
+        async for msg in self._valid_messages(self.keys.all_poses(), Overflow.LATEST_PER_KEY):
+            if isinstance(msg, PoseMsg) and msg.robot != self.id:
                 self.neighbours.update(msg, self.clock.now())
 
     async def _ranges_receive(self) -> None:
         """The team's initialisation ranges (window 0), for the pairwise-range frame."""
-        sub = self.mesh.subscribe(
-            self.keys.all_ranges(), maxsize=256, overflow=Overflow.DROP_OLDEST
-        )
-        async with sub:
-            async for sample in sub:
-                try:
-                    msg = decode(sample.key, sample.payload, self.keys)
-                except WireError as exc:
-                    self.drops.count(exc)
-                    continue
-                if isinstance(msg, RangesMsg) and msg.window == 0 and msg.robot != self.id:
-                    for o in msg.anchors:
-                        self._matrix.add(msg.robot, o.peer, o.mean_m)
+        async for msg in self._valid_messages(self.keys.all_ranges(), Overflow.DROP_OLDEST):
+            if isinstance(msg, RangesMsg) and msg.window == 0 and msg.robot != self.id:
+                for o in msg.anchors:
+                    self._matrix.add(msg.robot, o.peer, o.mean_m)
 
     # -- membership ---------------------------------------------------------------------------
     async def _membership(self) -> None:
