@@ -95,11 +95,17 @@ class NeighbourTable:
 
     def __init__(self) -> None:
         self._by_id: dict[int, Neighbour] = {}
+        # recent positions per robot, for anchors that move while they are ranged (concurrent
+        # mode: one UWBRange takes 0.5 s)
+        self._tracks: dict[int, PoseHistory] = {}
 
     def update(self, msg: PoseMsg, received_s: float) -> None:
         old = self._by_id.get(msg.robot)
         if old is not None and old.stamp_s > msg.t:
             return  # at-least-once delivery may reorder; keep the newest
+        self._tracks.setdefault(msg.robot, PoseHistory(maxlen=64)).append(
+            msg.t, (msg.x, msg.y, msg.theta)
+        )
         c = msg.cov
         self._by_id[msg.robot] = Neighbour(
             msg.robot, (msg.x, msg.y), (c[0], c[1], c[3], c[4]), msg.moving, msg.source,
@@ -108,6 +114,18 @@ class NeighbourTable:
 
     def forget(self, robot_id: int) -> None:
         self._by_id.pop(robot_id, None)
+        self._tracks.pop(robot_id, None)
+
+    def position_at(self, robot_id: int, t_s: float, mirrored: bool) -> tuple[float, float] | None:
+        """Where ``robot_id`` was at ``t_s`` (interpolated, within 0.5 s of a report), in a frame
+        of the given handedness."""
+        nb, track = self._by_id.get(robot_id), self._tracks.get(robot_id)
+        if nb is None or track is None:
+            return None
+        p = track.at(t_s, 0.5)
+        if p is None:
+            return None
+        return (-p[0], p[1]) if nb.mirrored != mirrored else (p[0], p[1])
 
     def get(self, robot_id: int) -> Neighbour | None:
         return self._by_id.get(robot_id)
@@ -744,30 +762,41 @@ class Agent:
         idx = select_anchors(self.pose.xy, xy, k=k)
         return [cands[int(i)] for i in idx]
 
-    def _compensated(self, o: _Obs, t_to: float) -> float:
-        """The range ``o`` as it would read at ``t_to``, from the odometry-driven pose history."""
+    def _at_instant(self, o: _Obs, t_to: float) -> tuple[tuple[float, float], float]:
+        """The anchor's position and the range ``o`` as they would be at ``t_to``.
+
+        First order: r(t1) = r(t0) + u·(Δp_self - Δp_anchor), u the unit vector from the anchor,
+        Δp_self from wheel odometry, Δp_anchor from the anchor's own reports (it moves only in
+        concurrent mode). The paper's estimator takes ranges as measured.
+        """
         if self.config.estimator == "paper":
-            return o.mean_m
+            return o.nb.xy, o.mean_m
+        a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
+        a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
+        anchor = a1 if a1 is not None else o.nb.xy
+        mx = my = 0.0
         q0 = self._odo_history.at(o.t_mid_s, 0.25)
         q1 = self._odo_history.at(t_to, 0.25)
-        if q0 is None or q1 is None:
-            return o.mean_m
-        # odometry displacement, rotated from the odometry frame into the team frame
-        rot = self.pose.theta_rad - q1[2]
-        c, s_ = math.cos(rot), math.sin(rot)
-        ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
-        mx, my = c * ddx - s_ * ddy, s_ * ddx + c * ddy
-        ax, ay = o.nb.xy
-        dx, dy = self.pose.x_m - ax, self.pose.y_m - ay
+        if q0 is not None and q1 is not None:
+            # odometry displacement, rotated from the odometry frame into the team frame
+            rot = self.pose.theta_rad - q1[2]
+            c, s_ = math.cos(rot), math.sin(rot)
+            ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
+            mx, my = c * ddx - s_ * ddy, s_ * ddx + c * ddy
+        if a0 is not None and a1 is not None:
+            mx -= a1[0] - a0[0]
+            my -= a1[1] - a0[1]
+        dx, dy = self.pose.x_m - anchor[0], self.pose.y_m - anchor[1]
         d = math.hypot(dx, dy)
         if d < 1e-6:
-            return o.mean_m
-        return max(0.0, o.mean_m + (dx * mx + dy * my) / d)
+            return anchor, o.mean_m
+        return anchor, max(0.0, o.mean_m + (dx * mx + dy * my) / d)
 
     def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
         stamp = max(o.stamp_s for o in obs)
-        anchors_xy = np.array([o.nb.xy for o in obs], dtype=np.float64)
-        ranges_m = np.array([self._compensated(o, stamp) for o in obs], dtype=np.float64)
+        at = [self._at_instant(o, stamp) for o in obs]
+        anchors_xy = np.array([a for a, _ in at], dtype=np.float64)
+        ranges_m = np.array([r for _, r in at], dtype=np.float64)
         # The sample spread over sqrt(n) is the standard error of the mean range.
         sigmas_m = np.array(
             [max(o.spread_m, 0.02) / math.sqrt(max(o.n, 1)) for o in obs], dtype=np.float64
