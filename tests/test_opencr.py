@@ -35,7 +35,7 @@ from teamd.io.opencr import (
     quaternion_yaw,
     stuff,
 )
-from teamd.io.pozyx import LinkSettings
+from teamd.io.serial_port import LinkSettings
 from teamd.sim.emu_opencr import IdealDiffDrive, OpenCREmulator
 
 FAST_LINK = LinkSettings(backoff_initial_s=0.02, backoff_max_s=0.2)

@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from teamd.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 from teamd.io.base import Battery, DeviceCounters, MotorBase, Odometry
-from teamd.io.pozyx import LinkSettings, SerialLink
+from teamd.io.serial_port import LinkSettings, SerialLink
 
 log = logging.getLogger(__name__)
 
