@@ -318,6 +318,8 @@ class Agent:
             "alive": sorted(self.alive),
             "moving": self.moving,
             "tiles": len(self.grid.tiles),
+            "range_bias_m": self.bias_estimate_m,
+            "range_bias_applied": self.bias is not None,
             "counters": dict(self.counters.__dict__),
             "drops": self.drops.as_dict(),
         }

@@ -65,12 +65,14 @@ def uwb_sample(
     if not math.isfinite(d_true_m) or d_true_m > params.uwb_max_range_m:
         return None
     if line_of_sight:
-        return d_true_m + params.uwb_sigma_m * float(rng.standard_normal())
+        return d_true_m + params.uwb_los_bias_m + params.uwb_sigma_m * float(rng.standard_normal())
     if not params.uwb_nlos:
         return None
     lo, hi = params.uwb_nlos_bias_m
     bias = float(rng.uniform(lo, hi))
-    return d_true_m + bias + params.uwb_sigma_m * float(rng.standard_normal())
+    return (
+        d_true_m + params.uwb_los_bias_m + bias + params.uwb_sigma_m * float(rng.standard_normal())
+    )
 
 
 def disc_hits(

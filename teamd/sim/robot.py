@@ -31,7 +31,7 @@ error is about 2 mm and the heading error about 1.6° (σ), i.e. slow drift, as 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Protocol
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -78,6 +78,11 @@ class SimParams(BaseModel):
     wheel_scale_error_sigma: _NonNeg = 0.0
     wheel_scale_error_per_robot: dict[int, float] = Field(default_factory=dict)
     gyro_bias_radps: float = 0.0
+    # Where odometry's heading comes from. "wheels": the wheel-speed difference (plus the gyro
+    # bias). "imu": the TurtleBot3 node's default (use_imu: true, hardware.md §3.6), the true
+    # turn plus the gyro bias and an angle random walk of gyro_noise_radps_rt_hz.
+    odom_heading: Literal["wheels", "imu"] = "wheels"
+    gyro_noise_radps_rt_hz: _NonNeg = 1e-4
     gyro_bias_sigma_radps: _NonNeg = 0.0
     gyro_bias_per_robot: dict[int, float] = Field(default_factory=dict)
     # LiDAR: LDS-01 (hardware.md §2.1); the paper throttles the rate to 0.1 Hz in one study.
@@ -88,6 +93,9 @@ class SimParams(BaseModel):
     lidar_beams: Annotated[int, Field(ge=4, le=4096)] = 360
     # UWB: paper eq. (1), d = d_true + N(0, 0.10 m) with line of sight, none otherwise.
     uwb_sigma_m: _NonNeg = 0.10
+    # A constant offset of every range (antenna delay). The paper's model has none; real
+    # DW1000 radios read +0.12 to +0.18 m long in line of sight (baselines.md §6; LIAS: +0.17 m).
+    uwb_los_bias_m: float = 0.0
     uwb_rate_hz: _Pos = 20.0
     # Optional NLOS model (baselines.md §6): through walls a reading exists but carries a
     # positive bias drawn uniformly from this interval per sample.
@@ -224,6 +232,12 @@ class FleetState:
         edt = np.asarray(ndimage.distance_transform_edt(~occ), dtype=np.float64) * self._res
         self._safe_m = np.where(occ, -1.0, edt - self._res * math.sqrt(2.0))
         self._rngs = odom_rngs
+        # The IMU's noise stream is spawned from the first odometry generator's seed, without
+        # drawing from it, so the wheel-noise streams are the same in both heading modes.
+        seed_seq = odom_rngs[0].bit_generator.seed_seq if odom_rngs else None
+        self._imu_rng = np.random.default_rng(
+            seed_seq.spawn(1)[0] if isinstance(seed_seq, np.random.SeedSequence) else 0
+        )
         # Noise comes in blocks per robot (one generator each): a per-step call per robot would
         # cost more than the physics.
         self._block = 512
@@ -326,9 +340,11 @@ class FleetState:
         self.v = v
         self.w = w
         self.distance_m += np.abs(v) * dt_s
-        self._odometry(left * dt_s, right * dt_s, dt_s)
+        self._odometry(left * dt_s, right * dt_s, dt_s, w * dt_s)
 
-    def _odometry(self, d_left_m: FloatArray, d_right_m: FloatArray, dt_s: float) -> None:
+    def _odometry(
+        self, d_left_m: FloatArray, d_right_m: FloatArray, dt_s: float, true_dth: FloatArray
+    ) -> None:
         p = self.params
         if p.odom_noise_var_m2 > 0.0:
             noise = self._next_noise()
@@ -338,7 +354,11 @@ class FleetState:
         d_left_m = d_left_m * scale
         d_right_m = d_right_m * scale
         ds = 0.5 * (d_left_m + d_right_m)
-        dth = (d_right_m - d_left_m) / p.wheel_separation_m + self.gyro_bias * dt_s
+        if p.odom_heading == "imu":
+            walk = p.gyro_noise_radps_rt_hz * math.sqrt(dt_s)
+            dth = true_dth + self.gyro_bias * dt_s + walk * self._imu_rng.standard_normal(ds.shape)
+        else:
+            dth = (d_right_m - d_left_m) / p.wheel_separation_m + self.gyro_bias * dt_s
         theta = self.odom[:, 2]
         mid = theta + 0.5 * dth
         self.odom[:, 0] += ds * np.cos(mid)
