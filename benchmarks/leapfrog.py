@@ -46,9 +46,17 @@ def main() -> None:
     ap.add_argument("--intersect", action="store_true", help="ekf: split covariance intersection")
     ap.add_argument("--smoother", action="store_true", help="ekf: team smoother in the loop")
     ap.add_argument("--nlos", action="store_true")
+    ap.add_argument(
+        "--odom-heading",
+        choices=("wheels", "imu"),
+        default="wheels",
+        help="odometry heading source",
+    )
     a = ap.parse_args()
     noise = _noise(a.wheel_var)
-    params = drift_params(odom_noise_var_m2=a.wheel_var, uwb_nlos=a.nlos)
+    params = drift_params(
+        odom_noise_var_m2=a.wheel_var, uwb_nlos=a.nlos, odom_heading=a.odom_heading
+    )
     print(f"world {a.world}, {a.robots} robots, {a.seeds} seeds, progress {a.progress} m, "
           f"wheel var {a.wheel_var:g} m²/m, nlos {a.nlos}")  # fmt: skip
     for est in a.estimators.split(","):
