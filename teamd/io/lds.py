@@ -110,7 +110,29 @@ class Lds01Packet(NamedTuple):
     stream_end: int
 
 
-class Lds01Parser:
+class _StreamParser:
+    """The byte-stream state both LDS parsers keep: the unparsed tail, the stream offset, and
+    whether the stream is aligned on a packet boundary."""
+
+    def __init__(self, counters: DeviceCounters | None = None) -> None:
+        self.counters = counters if counters is not None else DeviceCounters()
+        self.discarded_bytes = 0
+        self._buf = bytearray()
+        self._fed = 0
+        self._aligned = False
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._buf)
+
+    def reset(self) -> None:
+        """Forget the byte stream (a new connection); counts are kept."""
+        self._buf.clear()
+        self._fed = 0
+        self._aligned = False
+
+
+class Lds01Parser(_StreamParser):
     """Sans-IO LDS-01 packet parser with resync.
 
     A packet is accepted only by framing: sync 0xFA and index 0xA0..0xDB, followed 42 bytes on
@@ -125,23 +147,9 @@ class Lds01Parser:
     ) -> None:
         if checksum not in ("none", "xv11", "sum8"):
             raise ValueError(f"unknown LDS-01 checksum {checksum!r}; use none, xv11 or sum8")
+        super().__init__(counters)
         self.checksum: Lds01Checksum = checksum
-        self.counters = counters if counters is not None else DeviceCounters()
-        self.discarded_bytes = 0
         self.checksum_votes = {"xv11": 0, "sum8": 0}
-        self._buf = bytearray()
-        self._fed = 0
-        self._aligned = False
-
-    @property
-    def pending_bytes(self) -> int:
-        return len(self._buf)
-
-    def reset(self) -> None:
-        """Forget the byte stream (a new connection); counts are kept."""
-        self._buf.clear()
-        self._fed = 0
-        self._aligned = False
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Lds01Packet]:
         buf = self._buf
@@ -374,29 +382,12 @@ class Lds02Packet(NamedTuple):
         return self.span_deg() <= self.speed_dps * LDS02_POINTS / LDS02_SAMPLE_HZ * 1.5
 
 
-class Lds02Parser:
+class Lds02Parser(_StreamParser):
     """Sans-IO LDS-02 packet parser: header 0x54 0x2C, CRC-8/0x4D over bytes 0..45, resync.
 
     A CRC-valid packet that spans more angle than its speed allows is counted as a bad frame
     and dropped, as the vendor driver does.
     """
-
-    def __init__(self, counters: DeviceCounters | None = None) -> None:
-        self.counters = counters if counters is not None else DeviceCounters()
-        self.discarded_bytes = 0
-        self._buf = bytearray()
-        self._fed = 0
-        self._aligned = False
-
-    @property
-    def pending_bytes(self) -> int:
-        return len(self._buf)
-
-    def reset(self) -> None:
-        """Forget the byte stream (a new connection); counts are kept."""
-        self._buf.clear()
-        self._fed = 0
-        self._aligned = False
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Lds02Packet]:
         buf = self._buf
