@@ -24,7 +24,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import AsyncIterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -219,7 +219,6 @@ class AgentCounters:
     queries_served: int = 0
     device_errors: int = 0
     schedule_reforms: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class Agent:
@@ -299,7 +298,6 @@ class Agent:
         self._last_integrated: tuple[float, float, float] | None = None
         self._pose_seq = 0
         self._window = 0
-        self._odom_origin: tuple[float, float, float] | None = None
         self._last_stop_window: int | None = None
         self.drive = DriveParams(max_v_mps=devices.base.max_v_mps)
         self._waypoint = 0

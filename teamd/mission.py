@@ -264,9 +264,7 @@ _SETTLE_PASSES = 3
 
 async def run_mission(s: MissionSettings) -> int:
     result = await mission(s)
-    overall = result.metrics.get("localization", {})
     print(json.dumps({"out_dir": str(result.out_dir), "summary": result.metrics.get("summary")}))
-    _ = overall
     return 0
 
 
@@ -338,7 +336,7 @@ async def mission(s: MissionSettings) -> MissionResult:
                     _truth_pose_err((a.pose.x_m, a.pose.y_m), sim.true_pose(a.id)[:2])
                     for a in agents
                 ]
-                prog.show(clock.now(), sum(len(a.grid.tiles) for a in agents) * 10.24, max(errs))
+                prog.show(clock.now(), sink.explored_area_m2(), max(errs))
             # Whatever the sink missed under load it now asks each robot's queryable for,
             # over the mesh, while the agents still run.
             for a in agents:
