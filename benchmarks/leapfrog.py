@@ -1,17 +1,20 @@
 """Leapfrog drift benchmark: the worst robot's error against the team's progress.
 
 Reproduces the issue's finding on teamd's simulator (teamd.sim.leapfrog: no agents, no Zenoh)
-and measures the estimators side by side on the same sensor readings (paired seeds).
+and measures the estimators side by side on the same sensor readings (paired seeds): ``paper``
+(centroid of the 3 nearest anchors, odometry in between), ``ekf`` (the per-robot fusing filter,
+teamd.localize) and ``team`` (the joint filter handed from mover to mover, teamd.teamfilter).
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/leapfrog.py
-        [--world corridor] [--seeds 10] [--progress 100] [--robots 4]
-        [--estimators paper,ekf] [--wheel-var 1e-5] [--intersect] [--smoother]
+        [--world corridor|ymaze|lavatube] [--seeds 10] [--progress 100] [--duration S]
+        [--robots 4] [--estimators paper,ekf,team] [--odom-heading imu|wheels]
+        [--nlos] [--team-moving] [--smoother]
 
-``--wheel-var`` is the simulator's wheel-travel variance per metre (SimParams.odom_noise_var_m2,
-default 1e-5: the paper's "0.01 mm", 1.6°/√m of heading random walk); the Localizer's motion
-model is set to match it. Prints, every checkpoint, the median and p90 over seeds of the worst
-robot's position error, then NEES statistics (2-D, every robot after every hop) and the CPU
-time per range update.
+Errors: the issue's budget (teamd.sim.leapfrog.drift_params: 1 % wheel-radius scale error per
+robot, gyro bias 0.05 °/s, UWB σ 0.1 m, 10 samples, LiDAR σ 0.01 m), IMU heading with the
+MPU-9250's 0.01 °/s/√Hz. Known initial poses (σ 1 cm, 0.1°). Prints, every checkpoint, the
+median and p90 over seeds of the worst robot's position error, then the final and maximum
+errors, NEES statistics (2-D, every robot after every hop) and the CPU time per range update.
 """
 
 from __future__ import annotations
@@ -27,51 +30,42 @@ from teamd.localize import Localizer, OdomNoise
 from teamd.sim.leapfrog import LeapfrogConfig, SmootherObserver, drift_params, run_leapfrog
 
 
-def _noise(var: float) -> OdomNoise:
-    # the simulator's wheel model: along σ²/2, turn σ²/sep, drift 2σ²/sep² (sep 0.16 m)
-    return OdomNoise(
-        along_var_per_m=var / 2, turn_var_per_rad=var / 0.16, drift_var_per_m=2 * var / 0.0256
-    )
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--world", default="corridor")
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--progress", type=float, default=100.0)
     ap.add_argument("--duration", type=float, default=math.inf)
     ap.add_argument("--robots", type=int, default=4)
-    ap.add_argument("--estimators", default="paper,ekf")
-    ap.add_argument("--wheel-var", type=float, default=1e-5)
-    ap.add_argument("--intersect", action="store_true", help="ekf: split covariance intersection")
+    ap.add_argument("--estimators", default="paper,ekf,team")
+    ap.add_argument("--odom-heading", choices=("imu", "wheels"), default="imu")
+    ap.add_argument("--nlos", action="store_true", help="UWB NLOS bias behind walls")
+    ap.add_argument("--team-moving", action="store_true", help="team: fuse rounds while driving")
     ap.add_argument("--smoother", action="store_true", help="ekf: team smoother in the loop")
-    ap.add_argument("--nlos", action="store_true")
-    ap.add_argument(
-        "--odom-heading",
-        choices=("wheels", "imu"),
-        default="wheels",
-        help="odometry heading source",
-    )
     a = ap.parse_args()
-    noise = _noise(a.wheel_var)
-    params = drift_params(
-        odom_noise_var_m2=a.wheel_var, uwb_nlos=a.nlos, odom_heading=a.odom_heading
-    )
-    print(f"world {a.world}, {a.robots} robots, {a.seeds} seeds, progress {a.progress} m, "
-          f"wheel var {a.wheel_var:g} m²/m, nlos {a.nlos}")  # fmt: skip
+    params = drift_params(uwb_nlos=a.nlos, odom_heading=a.odom_heading)
+    noise = OdomNoise() if a.odom_heading == "imu" else OdomNoise.wheels()
+    init_cov = np.diag([0.01**2, 0.01**2, math.radians(0.1) ** 2])
+    print(f"world {a.world}, {a.robots} robots, seeds {a.seed0}..{a.seed0 + a.seeds - 1}, "
+          f"progress {a.progress} m, duration {a.duration} s, heading {a.odom_heading}, "
+          f"nlos {a.nlos}")  # fmt: skip
     for est in a.estimators.split(","):
         worst, nees, cpu, final, mx = [], [], [], [], []
         t0 = time.perf_counter()
         smooth_ms: list[float] = []
-        for seed in range(a.seeds):
+        sim_s: list[float] = []
+        for seed in range(a.seed0, a.seed0 + a.seeds):
             cfg = LeapfrogConfig(
                 world=a.world, n_robots=a.robots, seed=seed, estimator=est,
                 progress_m=a.progress, duration_s=a.duration, params=params,
+                team_moving_rounds=a.team_moving,
             )  # fmt: skip
             obs = SmootherObserver() if a.smoother and est == "ekf" else None
+            kind = "ekf" if est == "team" else est
 
-            def make(rid: int, pose: tuple[float, float, float], est: str = est) -> Localizer:
-                return Localizer(pose, estimator=est, odom_noise=noise, intersect=a.intersect)
+            def make(rid: int, pose: tuple[float, float, float], kind: str = kind) -> Localizer:
+                return Localizer(pose, estimator=kind, odom_noise=noise, initial_cov=init_cov)
 
             r = run_leapfrog(cfg, make, obs)
             worst.append(r.worst_err_m)
@@ -79,6 +73,7 @@ def main() -> None:
             cpu.append(r.cpu_per_update_s)
             final.append(r.final_worst_m)
             mx.append(r.max_err_m)
+            sim_s.append(r.sim_time_s)
             if obs is not None:
                 sm = obs.smoother
                 smooth_ms.append(1e3 * sm.solve_s / max(sm.solves, 1))
@@ -87,20 +82,20 @@ def main() -> None:
         prog = [i * LeapfrogConfig().checkpoint_m for i in range(n)]
         label = (
             est
-            + (" +sci" if a.intersect and est == "ekf" else "")
+            + (" +moving" if a.team_moving and est == "team" else "")
             + (" +smoother" if smooth_ms else "")
         )
-        print(f"\n== {label} ({time.perf_counter() - t0:.0f} s wall)")
+        print(f"\n== {label} ({time.perf_counter() - t0:.0f} s wall, "
+              f"{np.median(sim_s):.0f} simulated s per run)")  # fmt: skip
         print("progress_m  " + " ".join(f"{p:6.0f}" for p in prog))
         print("median_m    " + " ".join(f"{v:6.2f}" for v in np.median(W, 0)))
         print("p90_m       " + " ".join(f"{v:6.2f}" for v in np.percentile(W, 90, 0)))
         N = np.asarray(nees)
         lo, hi = chi2.ppf([0.025, 0.975], 2 * N.size) / N.size
-        p90 = np.percentile(final, 90)
-        print(f"final worst: median {np.median(final):.2f} m, p90 {p90:.2f} m; "
-              f"max over run: median {np.median(mx):.2f} m")  # fmt: skip
+        print(f"final worst: median {np.median(final):.2f} m, p90 {np.percentile(final, 90):.2f}"
+              f" m; max over run: median {np.median(mx):.2f} m, worst {max(mx):.2f} m")  # fmt: skip
         print(f"NEES (2-D): mean {N.mean():.2f} (95 % bounds for the mean {lo:.2f}..{hi:.2f}), "
-              f"median {np.median(N):.2f}, {np.mean(N > 5.991):.0%} above χ²(2) 95 %")  # fmt: skip
+              f"median {np.median(N):.2f}, {np.mean(N > 5.991):.1%} above χ²(2) 95 %")  # fmt: skip
         print(f"CPU per range update: median {1e6 * np.median(cpu):.0f} µs")
         if smooth_ms:
             print(f"smoother: median {np.median(smooth_ms):.1f} ms per solve (one per stop)")

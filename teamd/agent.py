@@ -33,7 +33,17 @@ from teamd.drive import DriveParams, drive_command
 from teamd.errors import DeviceError, GeometryError, ScheduleError, TeamdError, WireError
 from teamd.grid import GridConfig, OccupancyGrid
 from teamd.io.base import Lidar, MotorBase, Odometry, RangingRadio, Scan
-from teamd.localize import Localizer, PoseEstimate, RangeBias, select_anchors, trilaterate
+from teamd.localize import (
+    Localizer,
+    OdomNoise,
+    PoseEstimate,
+    RangeBias,
+    anchor_at_instant,
+    burst_sigma,
+    odom_displacement,
+    select_anchors,
+    trilaterate,
+)
 from teamd.mesh import Mesh, Overflow, Query
 from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
 from teamd.teaminit import RangeMatrix, heading_and_handedness
@@ -252,7 +262,11 @@ class Agent:
         else:
             cov0 = None
         self.localizer = Localizer(
-            pose0, estimator=config.estimator, stamp_s=clock.now(), initial_cov=cov0
+            pose0,
+            estimator=config.estimator,
+            stamp_s=clock.now(),
+            initial_cov=cov0,
+            odom_noise=OdomNoise() if config.odom_heading == "imu" else OdomNoise.wheels(),
         )
         self.ready = self.heading_known
         self.mirrored = False
@@ -500,7 +514,7 @@ class Agent:
             true_m = math.hypot(me[0] - nb.xy[0], me[1] - nb.xy[1])
             rb.add(self.id, peer, mean_m, true_m)
             errs.append(mean_m - true_m)
-            ses.append(max(spread_m, 0.02) / math.sqrt(max(n, 1)))
+            ses.append(burst_sigma(spread_m, n, self.config.uwb_sigma_m))
         if not errs:
             return
         rb.fit()
@@ -531,7 +545,7 @@ class Agent:
         fix = trilaterate(
             np.array([o[0] for o in obs]),
             np.array([o[1] for o in obs]),
-            np.array([max(o[2], 0.02) / math.sqrt(o[3]) for o in obs]),
+            np.array([burst_sigma(o[2], o[3], self.config.uwb_sigma_m) for o in obs]),
             method="wls",
             prior=self.pose.xy,
         )
@@ -711,8 +725,8 @@ class Agent:
         The paper's estimator trilaterates each round of ranges as measured, although the robot
         moved while they were taken (UWBRange takes 0.5 s per anchor). The other estimators
         first bring every range to one instant with the odometry displacement since the middle
-        of its sampling (first order: r(t1) = r(t0) + u·(p(t1) - p(t0)), u the unit vector from
-        the anchor). The EKF also takes rounds of fewer than 3 ranges (a partial update).
+        of its sampling (:meth:`_at_instant`). The EKF also takes rounds of fewer than 3 ranges
+        (a partial update).
         """
         partial_ok = self.config.estimator == "ekf"
         while self.clock.now() < end_s:
@@ -762,44 +776,36 @@ class Agent:
         idx = select_anchors(self.pose.xy, xy, k=k)
         return [cands[int(i)] for i in idx]
 
-    def _at_instant(self, o: _Obs, t_to: float) -> tuple[tuple[float, float], float]:
-        """The anchor's position and the range ``o`` as they would be at ``t_to``.
+    def _at_instant(self, o: _Obs, t_to: float) -> tuple[float, float]:
+        """Where the anchor of ``o`` must be for its range to hold at ``t_to``.
 
-        First order: r(t1) = r(t0) + u·(Δp_self - Δp_anchor), u the unit vector from the anchor,
-        Δp_self from wheel odometry, Δp_anchor from the anchor's own reports (it moves only in
-        concurrent mode). The paper's estimator takes ranges as measured.
+        The robot moved since the middle of the range's sampling (wheel odometry), and in
+        concurrent mode the anchor did too (its own reports): the range is kept and the anchor
+        moved by the difference (:func:`teamd.localize.anchor_at_instant`, exact where a first
+        -order range correction is biased). The paper's estimator takes ranges as measured.
         """
         if self.config.estimator == "paper":
-            return o.nb.xy, o.mean_m
+            return o.nb.xy
         a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
         a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
         anchor = a1 if a1 is not None else o.nb.xy
-        mx = my = 0.0
+        me = (0.0, 0.0)
         q0 = self._odo_history.at(o.t_mid_s, 0.25)
         q1 = self._odo_history.at(t_to, 0.25)
         if q0 is not None and q1 is not None:
-            # odometry displacement, rotated from the odometry frame into the team frame
-            rot = self.pose.theta_rad - q1[2]
-            c, s_ = math.cos(rot), math.sin(rot)
-            ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
-            mx, my = c * ddx - s_ * ddy, s_ * ddx + c * ddy
+            me = odom_displacement(q0, q1, self.pose.theta_rad)
+        moved = (0.0, 0.0)
         if a0 is not None and a1 is not None:
-            mx -= a1[0] - a0[0]
-            my -= a1[1] - a0[1]
-        dx, dy = self.pose.x_m - anchor[0], self.pose.y_m - anchor[1]
-        d = math.hypot(dx, dy)
-        if d < 1e-6:
-            return anchor, o.mean_m
-        return anchor, max(0.0, o.mean_m + (dx * mx + dy * my) / d)
+            moved = (a1[0] - a0[0], a1[1] - a0[1])
+        return anchor_at_instant((anchor[0], anchor[1]), me, moved)
 
     def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
         stamp = max(o.stamp_s for o in obs)
-        at = [self._at_instant(o, stamp) for o in obs]
-        anchors_xy = np.array([a for a, _ in at], dtype=np.float64)
-        ranges_m = np.array([r for _, r in at], dtype=np.float64)
+        anchors_xy = np.array([self._at_instant(o, stamp) for o in obs], dtype=np.float64)
+        ranges_m = np.array([o.mean_m for o in obs], dtype=np.float64)
         # The sample spread over sqrt(n) is the standard error of the mean range.
         sigmas_m = np.array(
-            [max(o.spread_m, 0.02) / math.sqrt(max(o.n, 1)) for o in obs], dtype=np.float64
+            [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs], dtype=np.float64
         )
         anchor_cov = np.array(
             [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],

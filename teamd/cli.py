@@ -172,24 +172,33 @@ def eval_(
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     docs: Annotated[bool, typer.Option(help="Copy RESULTS.md and figures to docs/.")] = False,
     speedup: Annotated[float, typer.Option(help="Simulated s per real s (0: default).")] = 0.0,
+    jobs: Annotated[int, typer.Option(help="Missions / rbpf-slam runs at once (0: 2).")] = 0,
     no_slam: Annotated[bool, typer.Option("--no-slam", help="Skip the MRPT rows.")] = False,
     verbose: Verbose = 0,
 ) -> None:
     """Run the paper's experiment matrix against MRPT's rbpf-slam and write RESULTS.md."""
+    import os
     import shlex
 
     from teamd.eval.harness import EvalSettings, publish, run
 
     _setup_logging(verbose)
-    extra: dict[str, Any] = {"command": "teamd " + shlex.join(sys.argv[1:]), "slam": not no_slam}
+    # One BLAS thread per process: the harness runs several processes on few cores. Set
+    # before the worker processes start (they inherit it).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    command = "teamd " + shlex.join(sys.argv[1:])
+    command = f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']} {command}"
+    extra: dict[str, Any] = {"command": command, "slam": not no_slam}
     if speedup > 0:
         extra["speedup"] = speedup
-    s = (
-        EvalSettings.quick_subset(out or Path("teamd-eval-quick"), **extra)
-        if quick
-        else EvalSettings(out_dir=out or Path("teamd-eval"), **extra)
-    )
+    if jobs > 0:
+        extra["jobs"] = jobs
     try:
+        s = (
+            EvalSettings.quick_subset(out or Path("teamd-eval-quick"), **extra)
+            if quick
+            else EvalSettings(out_dir=out or Path("teamd-eval"), **extra)
+        )
         md = run(s)
         if docs:
             md = publish(md, Path("docs"))

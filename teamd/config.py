@@ -75,7 +75,13 @@ class AgentConfig(_Strict):
     window_s: Annotated[float, Field(gt=0)] = 5.0
     buffer_s: Annotated[float, Field(ge=0)] = 0.3
     estimator: Literal["paper", "fix", "ekf"] = "ekf"
+    # Where the base's odometry heading comes from (teamd.localize.OdomNoise.heading): the
+    # TurtleBot3 firmware's IMU yaw, or the wheels (use_imu: false).
+    odom_heading: Literal["imu", "wheels"] = "imu"
     ranging_samples: Annotated[int, Field(ge=1, le=100)] = 10
+    # The radio's per-sample range sigma (the paper's UWB model, 0.1 m): a burst's mean range
+    # counts with max(spread, uwb_sigma_m)/sqrt(n) (teamd.localize.burst_sigma).
+    uwb_sigma_m: Annotated[float, Field(gt=0, le=5.0)] = 0.1
     sync_timeout_s: Annotated[float, Field(gt=0)] = 0.1
     pose_rate_hz: Annotated[float, Field(gt=0)] = 10.0
     map_rate_hz: Annotated[float, Field(gt=0)] = 1.0

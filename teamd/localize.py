@@ -1616,43 +1616,117 @@ class RangeBias:
         return cast(FloatArray, np.maximum(r - b, 0.0))
 
 
+def odom_displacement(
+    q0: tuple[float, float, float], q1: tuple[float, float, float], theta_rad: float
+) -> tuple[float, float]:
+    """The displacement from odometry pose ``q0`` to ``q1`` (own odometry frame), rotated into
+    the team frame of a robot whose team-frame heading at ``q1`` is ``theta_rad``."""
+    rot = theta_rad - q1[2]
+    c, s = math.cos(rot), math.sin(rot)
+    ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
+    return c * ddx - s * ddy, s * ddx + c * ddy
+
+
+def burst_sigma(spread_m: float, n: int, sigma_m: float = DEFAULT_SIGMA_M) -> float:
+    """The standard error of a burst's mean range: the larger of the samples' spread and the
+    radio's own per-sample σ, over √n.
+
+    The spread of 10 samples is itself uncertain (±24 % at 1σ), and weighting each burst by
+    it alone trusts the lucky tight bursts too much: in the leapfrog benchmark that alone
+    put the team filter's NEES at 7 instead of ~2, and its error up 4×. The floor is the
+    radio's σ; a wider spread (multipath, a moving target) still widens it.
+    """
+    return max(float(spread_m), float(sigma_m)) / math.sqrt(max(int(n), 1))
+
+
+def anchor_at_instant(
+    anchor_xy: tuple[float, float],
+    self_disp_xy: tuple[float, float],
+    anchor_disp_xy: tuple[float, float] = (0.0, 0.0),
+) -> tuple[float, float]:
+    """A range measured at t0 as a range at t1, exactly: to a virtual anchor.
+
+    r(t0) = ‖p(t0) − a(t0)‖ with p(t0) = p(t1) − Δp and a(t0) = a(t1) − Δa, so r(t0) is the
+    range from p(t1) to a(t1) + Δp − Δa. Moving the anchor instead of correcting the range to
+    first order (r + u·Δ) keeps the curvature: the first-order form is short by |Δ⊥|²/2r, a
+    4.5 cm bias at 0.3 m of sideways motion 1 m from the anchor, ~10σ of a 10-sample mean.
+    """
+    return (
+        anchor_xy[0] + self_disp_xy[0] - anchor_disp_xy[0],
+        anchor_xy[1] + self_disp_xy[1] - anchor_disp_xy[1],
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # Public: Localizer
 # --------------------------------------------------------------------------------------------
+
+
+HeadingSource = Literal["imu", "wheels"]
+HEADING_SOURCES: tuple[str, ...] = get_args(HeadingSource)
 
 
 @dataclass(frozen=True, slots=True)
 class OdomNoise:
     """Noise of the motion model: wheel odometry plus the yaw-rate sensor.
 
+    ``heading`` is where the odometry's heading comes from: ``imu`` (the TurtleBot3 default,
+    ``use_imu: true``, hardware spec §3.6: the gyro's yaw, which the wheel scale error does not
+    touch) or ``wheels`` (the wheel-speed difference over the separation, which it scales).
+
     Random-walk terms, growing with what was driven: translation variance per metre along and
-    across the track, heading variance per radian turned and per metre driven. The defaults are
-    the TurtleBot3 wheel model of :mod:`teamd.sim.robot` (wheel-travel variance σ² = 1e-5 m²
-    per metre per wheel, separation 0.16 m): along σ²/2, turn σ²/sep, drift 2σ²/sep².
+    across the track, heading variance per radian turned and per metre driven, and the yaw-rate
+    white-noise density ``gyro_noise_radps`` (rad/s/√Hz) over time. The defaults are the Burger
+    with IMU yaw: the wheel-travel variance σ² = 1e-5 m² per metre per wheel (along σ²/2), the
+    MPU-9250's rate noise density 0.01 °/s/√Hz, and 0.3 % gyro scale error per radian turned.
+    :meth:`wheels` gives the wheel-heading model (turn σ²/sep, drift 2σ²/sep², sep 0.16 m).
 
     Systematic terms, estimated as states by the fusing estimator (``ekf``): ``scale_sigma``
     the wheel-radius scale error (1σ, relative) and ``gyro_bias_sigma_radps`` the initial yaw
-    rate bias (1σ). ``gyro_noise_radps`` is the yaw-rate white-noise density (rad/s/√Hz), the
-    noise the bias is measured against while the robot stands still; ``bias_walk_radps`` the
-    bias random walk (rad/s/√s); a robot whose wheels did not turn and whose odometry heading
-    moved slower than ``zupt_max_radps`` is standing still.
+    rate bias (1σ); ``bias_walk_radps`` the bias random walk (rad/s/√s). The bias is measured
+    against the rate noise while the robot stands still: a robot whose wheels did not turn and
+    whose odometry heading moved slower than ``zupt_max_radps`` is standing still.
     """
 
     along_var_per_m: float = 5e-6
     across_var_per_m: float = 1e-6
-    turn_var_per_rad: float = 6.25e-5
-    drift_var_per_m: float = 7.8e-4
+    turn_var_per_rad: float = 1e-5
+    drift_var_per_m: float = 0.0
     scale_sigma: float = 0.01
     gyro_bias_sigma_radps: float = 0.003
-    gyro_noise_radps: float = 2e-4
+    gyro_noise_radps: float = 1.7e-4
     bias_walk_radps: float = 1e-5
     zupt_max_radps: float = 0.01
+    heading: HeadingSource = "imu"
 
     def __post_init__(self) -> None:
+        if self.heading not in HEADING_SOURCES:
+            raise ConfigError(
+                f"OdomNoise.heading must be one of {HEADING_SOURCES}, got {self.heading!r}"
+            )
         for name in self.__slots__:
+            if name == "heading":
+                continue
             v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0.0):
+            if not (isinstance(v, float | int) and math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"OdomNoise.{name} must be finite and >= 0, got {v}")
+
+    @classmethod
+    def wheels(
+        cls, wheel_var_m2_per_m: float = 1e-5, separation_m: float = 0.16, **kw: float
+    ) -> OdomNoise:
+        """Heading from the wheels: per-wheel travel variance σ² per metre (the simulator's
+        ``odom_noise_var_m2``) gives along σ²/2, turn σ²/sep, drift 2σ²/sep² (1.6 °/√m at
+        the Burger's 1e-5)."""
+        v = wheel_var_m2_per_m
+        base: dict[str, float] = {
+            "along_var_per_m": v / 2,
+            "turn_var_per_rad": v / separation_m,
+            "drift_var_per_m": 2 * v / separation_m**2,
+            "gyro_noise_radps": 0.0,
+        }
+        base.update(kw)
+        return cls(heading="wheels", **base)
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -1699,6 +1773,53 @@ class _HeadingRef:
     xy: tuple[float, float]
     var_xy: float
     odom: tuple[float, float, float]
+
+
+def wrap_angle(a_rad: float) -> float:
+    """``a_rad`` wrapped to [-π, π)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def motion_step(
+    x5: FloatArray, dxr: float, dyr: float, dth: float, dt: float, noise: OdomNoise
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One odometry increment applied to the fusing state (x, y, θ, b, k): the new state and
+    the (5, 5) Jacobian F and process noise Q of x' = f(x) + w.
+
+    (dxr, dyr, dθ) is the increment in the previous odometry frame over ``dt``. With g =
+    1/(1 + k): p += g R(θ_mid) (dx, dy); θ += g_h (dθ − b dt), where g_h = g when the heading
+    comes from the wheels (the scale error scales their difference too) and 1 for an IMU.
+    """
+    n = noise
+    x = x5.copy()
+    b, kk = float(x[3]), float(x[4])
+    g = 1.0 / (1.0 + kk)
+    wheels = n.heading == "wheels"
+    gh = g if wheels else 1.0
+    dtt = dth - b * dt
+    th_mid = float(x[2]) + 0.5 * gh * dtt
+    c, s_ = math.cos(th_mid), math.sin(th_mid)
+    tx, ty = c * dxr - s_ * dyr, s_ * dxr + c * dyr  # odometry displacement, team frame
+    x[0] += g * tx
+    x[1] += g * ty
+    x[2] = wrap_angle(float(x[2]) + gh * dtt)
+    F = np.eye(_NX)
+    F[0, 2], F[1, 2] = -g * ty, g * tx
+    F[0, 4], F[1, 4] = -g * g * tx, -g * g * ty
+    F[2, 3] = -gh * dt
+    F[2, 4] = -g * g * dtt if wheels else 0.0
+    dist = math.hypot(dxr, dyr)
+    along = n.along_var_per_m * dist
+    across = n.across_var_per_m * dist
+    cc, ss, cs = c * c, s_ * s_, c * s_
+    Q = np.zeros((_NX, _NX))
+    # (along, across) rotated into the team frame: R diag(along, across) Rᵀ
+    Q[0, 0] = along * cc + across * ss
+    Q[1, 1] = along * ss + across * cc
+    Q[0, 1] = Q[1, 0] = (along - across) * cs
+    Q[2, 2] = n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist + n.gyro_noise_radps**2 * dt
+    Q[3, 3] = n.bias_walk_radps**2 * dt
+    return x, F, Q
 
 
 _NX = 5
@@ -1772,34 +1893,11 @@ class _Fusion:
                 J[:, 3] -= k
                 self.Pi = J @ self.Pi @ J.T + r_var * np.outer(k, k)
             return True
-        b, kk = float(x[3]), float(x[4])
-        g = 1.0 / (1.0 + kk)
-        dtt = dth - b * dt
-        th_mid = float(x[2]) + 0.5 * g * dtt
-        c, s_ = math.cos(th_mid), math.sin(th_mid)
-        tx, ty = c * dxr - s_ * dyr, s_ * dxr + c * dyr  # odometry displacement, team frame
-        x[0] += g * tx
-        x[1] += g * ty
-        x[2] = _wrap(float(x[2]) + g * dtt)
-        F = np.eye(_NX)
-        F[0, 2], F[1, 2] = -g * ty, g * tx
-        F[0, 4], F[1, 4] = -g * g * tx, -g * g * ty
-        F[2, 3], F[2, 4] = -g * dt, -g * g * dtt
-        along = n.along_var_per_m * dist
-        across = n.across_var_per_m * dist
-        head = n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist + n.gyro_noise_radps**2 * dt
-        cc, ss, cs = c * c, s_ * s_, c * s_
+        x5, F, Q = motion_step(x, dxr, dyr, dth, dt, n)
+        self.x = x5
         out = []
         for M in (P, self.Pi) if self.intersect else (P,):
-            M = F @ M @ F.T
-            # (along, across) rotated into the team frame: R diag(along, across) Rᵀ
-            M[0, 0] += along * cc + across * ss
-            M[1, 1] += along * ss + across * cc
-            M[0, 1] += (along - across) * cs
-            M[1, 0] = M[0, 1]
-            M[2, 2] += head
-            M[3, 3] += walk
-            out.append(M)
+            out.append(F @ M @ F.T + Q)
         self.P = out[0]
         if self.intersect:
             self.Pi = out[1]
@@ -2047,7 +2145,9 @@ class Localizer:
             [
                 n.along_var_per_m * dist,
                 n.across_var_per_m * dist,
-                n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist,
+                n.turn_var_per_rad * abs(dth)
+                + n.drift_var_per_m * dist
+                + n.gyro_noise_radps**2 * dt,
             ]
         )
         P = Fx @ self._P @ Fx.T + Fu @ Q @ Fu.T
@@ -2059,7 +2159,7 @@ class Localizer:
         estimated gyro bias and wheel scale, and grow its covariance (same noise model)."""
         n = self.odom_noise
         g = 1.0 / (1.0 + self.wheel_scale_error)
-        dtt = (dth - self.gyro_bias_radps * dt) * g
+        dtt = (dth - self.gyro_bias_radps * dt) * (g if n.heading == "wheels" else 1.0)
         if dist == 0.0 and abs(dth) <= n.zupt_max_radps * dt:
             dtt = 0.0  # standing still: the odometry heading moved by the bias alone
         th = float(self._rel[2])
@@ -2079,7 +2179,9 @@ class Localizer:
         P[1, 1] += along * ss + across * cc
         P[0, 1] += (along - across) * cs
         P[1, 0] = P[0, 1]
-        P[2, 2] += n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist
+        P[2, 2] += (
+            n.turn_var_per_rad * abs(dth) + n.drift_var_per_m * dist + n.gyro_noise_radps**2 * dt
+        )
         self._rel_P = P
 
     def mark_stop(self) -> tuple[tuple[float, float, float], FloatArray]:
@@ -2274,6 +2376,7 @@ class Localizer:
 __all__ = [
     "DEFAULT_SIGMA_M",
     "ESTIMATORS",
+    "HEADING_SOURCES",
     "METHODS",
     "BatchFix",
     "Fix",
@@ -2281,12 +2384,17 @@ __all__ = [
     "OdomNoise",
     "PoseEstimate",
     "RangeBias",
+    "anchor_at_instant",
     "average_ranges",
+    "burst_sigma",
     "crlb",
     "gdop",
     "heading_from_motion",
     "initial_frame",
+    "motion_step",
+    "odom_displacement",
     "select_anchors",
     "trilaterate",
     "trilaterate_batch",
+    "wrap_angle",
 ]

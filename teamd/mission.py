@@ -304,6 +304,7 @@ async def mission(s: MissionSettings) -> MissionResult:
                 mode=s.mode,
                 window_s=s.window_s,
                 estimator=s.estimator,
+                odom_heading=params.odom_heading,
                 initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
                 initial_heading_known=s.init == "known",
                 target_heading_rad=st.target_heading_rad,

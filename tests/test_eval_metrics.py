@@ -221,3 +221,177 @@ def test_replay_rejects_a_non_finite_pose_by_counting() -> None:
     assert not replay.add(0, (math.nan, 0.0, 0.0), np.ones(1))
     assert replay.rejected == 1
     assert isinstance(replay.merged(), OccupancyGrid)
+
+
+# --- truth images, throttling, the agents' rule -----------------------------------------------
+
+
+def _thick_room() -> np.ndarray:
+    """A 20 × 30-cell world: solid rock everywhere except a 10 × 20 room (rows 5-14, cols 5-24)
+    and a sealed 2 × 2 pocket (rows 1-2, cols 1-2) no robot can reach."""
+    occ = np.ones((20, 30), dtype=bool)
+    occ[5:15, 5:25] = False
+    occ[1:3, 1:3] = False
+    return occ
+
+
+def test_visible_truth_keeps_reachable_space_and_wall_faces_only() -> None:
+    occ = _thick_room()
+    # A robot at the centre of cell (row 10, col 10).
+    truth = em.visible_truth(occ, RES, (0.0, 0.0), [(10.5 * RES, 10.5 * RES)])
+    classes = truth.classes()
+    assert int((classes == 0).sum()) == 10 * 20  # the room only, not the pocket
+    # The one-cell face around the 10 × 20 room: 12 × 22 − 10 × 20 cells.
+    assert int((classes == 100).sum()) == 12 * 22 - 10 * 20
+    assert classes[0, 0] == -1  # rock interior
+    assert classes[1, 1] == -1  # the sealed pocket
+    two = em.visible_truth(occ, RES, (0.0, 0.0), [(10.5 * RES, 10.5 * RES)], wall_cells=2)
+    assert int((two.classes() == 100).sum()) == 14 * 24 - 10 * 20
+
+
+def test_visible_truth_refuses_seeds_in_rock_or_outside() -> None:
+    occ = _thick_room()
+    with pytest.raises(GeometryError, match="in a wall"):
+        em.visible_truth(occ, RES, (0.0, 0.0), [(0.5 * RES, 0.5 * RES)])
+    with pytest.raises(GeometryError, match="outside"):
+        em.visible_truth(occ, RES, (0.0, 0.0), [(-1.0, 0.2)])
+
+
+def test_map_of_a_rock_world_is_not_charged_for_the_rock() -> None:
+    # A perfect map of the room: against the solid-rock truth every rock cell it cannot see
+    # is an error; against the visible truth none is.
+    occ = _thick_room()
+    truth = em.visible_truth(occ, RES, (0.0, 0.0), [(10.5 * RES, 10.5 * RES)])
+    cfg = GridConfig()
+    dense = np.zeros(occ.shape, dtype=np.float32)
+    classes = truth.classes()
+    dense[classes == 0] = -2.0
+    dense[classes == 100] = 2.0
+    grid = OccupancyGrid.from_dense(dense, (0.0, 0.0), cfg)
+    assert compare_maps(grid, truth).absolute_pixel_error == 0
+    solid = compare_maps(grid, TruthGrid(occ, RES, (0.0, 0.0)))
+    # Rock interior (all occupied minus the faces) and the pocket's 4 free cells.
+    n_rock = int(occ.sum()) - (12 * 22 - 10 * 20)
+    assert solid.absolute_pixel_error == n_rock + 4
+
+
+def test_observed_region_restricts_the_truth_to_what_was_seen() -> None:
+    occ = _thick_room()
+    truth = em.visible_truth(occ, RES, (0.0, 0.0), [(10.5 * RES, 10.5 * RES)])
+    dense = np.zeros(occ.shape, dtype=np.float32)
+    dense[8:10, 8:12] = -2.0  # a 2 × 4 patch seen free
+    grid = OccupancyGrid.from_dense(dense, (0.0, 0.0), GridConfig())
+    region = em.observed_region(truth, grid, margin_cells=1)
+    assert int(region.sum()) == 4 * 6  # the patch grown by one cell
+    seen = em.restrict_truth(truth, region)
+    assert int((seen.classes() != -1).sum()) == 4 * 6
+    # The patch's own map is then perfect but for the margin ring it did not classify.
+    assert compare_maps(grid, seen).absolute_pixel_error == 4 * 6 - 2 * 4
+    with pytest.raises(GeometryError, match="region"):
+        em.restrict_truth(truth, region[:-1])
+
+
+def test_throttling_5_hz_to_0_1_hz_keeps_the_scans_at_10_s_steps() -> None:
+    t = np.arange(1, 501) * 0.2  # a 5 Hz LiDAR for 100 s: 0.2, 0.4, ..., 100.0 (float noise)
+    k = em.throttle_indices(t, 0.1)
+    np.testing.assert_allclose(t[k], np.arange(1, 11) * 10.0)
+    assert k.shape == (10,)
+    assert em.throttle_indices(t, 5.0).shape == (500,)  # its own rate keeps every scan
+    with pytest.raises(GeometryError, match="non-decreasing"):
+        em.throttle_indices([1.0, 0.5], 0.1)
+
+
+@given(
+    rate=st.floats(min_value=0.05, max_value=2.0),
+    dt=st.floats(min_value=0.05, max_value=0.5),
+    n=st.integers(min_value=1, max_value=400),
+)
+def test_throttled_scans_are_one_per_period_and_first_in_it(rate: float, dt: float, n: int) -> None:
+    t = np.arange(1, n + 1) * dt
+    k = em.throttle_indices(t, rate)
+    slots = np.floor(t * rate + 1e-6)
+    assert np.unique(slots[k]).size == k.size  # at most one per period
+    assert set(slots[k].tolist()) == set(slots[slots >= 1].tolist())  # every period served
+    for i in k:
+        assert i == 0 or slots[i - 1] < slots[i]  # the first scan of its period
+
+
+def test_moving_flags_from_the_odometry_twist() -> None:
+    odom_t = np.array([0.0, 1.0, 2.0, 3.0])
+    twist = np.array([[0.0, 0.0], [0.2, 0.0], [0.0, 0.5], [0.0, 0.0]])
+    got = em.moving_at([0.5, 1.5, 2.9, 3.0, 9.0], odom_t, twist)
+    assert got.tolist() == [False, True, True, False, False]
+
+
+def _room_ranges(angles: np.ndarray, x: float, y: float) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (2.95 - x) / c, np.where(c < 0, (0.05 - x) / c, np.inf))
+        ty = np.where(s > 0, (1.95 - y) / s, np.where(s < 0, (0.05 - y) / s, np.inf))
+    return np.minimum(tx, ty)
+
+
+def test_agent_rule_takes_every_driving_scan_and_one_per_stop() -> None:
+    truth = _room_truth()
+    angles = np.arange(360) * math.pi / 180
+    # 5 Hz for 60 s: standing at x = 0.5 m for 20 s, driving 1.5 m in 20 s, standing again.
+    t = np.arange(1, 301) * 0.2
+    x = np.clip(0.5 + 0.075 * (t - 20.0), 0.5, 2.0)
+    moving = (t > 20.0) & (t <= 40.0)
+    poses = np.c_[x, np.full_like(t, 1.0), np.zeros_like(t)]
+    scans = np.stack([_room_ranges(angles, float(p[0]), 1.0) for p in poses])
+    who = np.zeros_like(t)
+
+    agent = em.ScanReplay.agent_rule(truth, angles, 3.5)
+    agent.run(t, who, poses, scans, [60.0], moving)
+    # One scan for the first stop, all 100 driving scans, none more for the second stop
+    # (the last driving scan was taken where the robot stopped).
+    assert agent.integrated == 1 + 100
+    assert agent.skipped == 300 - 101
+
+    # The throttled replay at 0.1 Hz: scans at 10, 20, ..., 60 s; two of them while driving
+    # (30 and 40 s), the one at 20 s is the end of the first stop (redundant after 10 s).
+    k = em.throttle_indices(t, 0.1)
+    lo = em.ScanReplay.agent_rule(truth, angles, 3.5)
+    lo.run(t[k], who[k], poses[k], scans[k], [60.0], moving[k])
+    assert t[k].tolist() == pytest.approx([10.0, 20.0, 30.0, 40.0, 50.0, 60.0])
+    assert lo.integrated == 3  # 10 s (first), 30 s and 40 s (driving)
+    assert lo.skipped == 3
+
+
+def test_crlb_with_one_sigma_per_anchor_by_hand() -> None:
+    # Anchors on +x, +y and -x of the point: F = diag(1/σ₁² + 1/σ₃², 1/σ₂²).
+    anchors = np.array([[[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0]]])
+    pos = np.zeros((1, 2))
+    sig = np.array([[0.1, 0.2, 0.1]])
+    bound, valid = em.crlb_series(pos, anchors, np.ones((1, 3), bool), sig)
+    assert valid.tolist() == [True]
+    assert bound[0] == pytest.approx(math.sqrt(0.01 / 2 + 0.04))
+    # One σ for all is the scalar case.
+    same, _ = em.crlb_series(pos, anchors, np.ones((1, 3), bool), np.full((1, 3), 0.1))
+    assert same[0] == pytest.approx(em.crlb_rmse_m(anchors[0], pos[0], 0.1))
+    with pytest.raises(GeometryError, match="sigma"):
+        em.crlb_series(pos, anchors, np.ones((1, 3), bool), np.array([[0.1, 0.0, 0.1]]))
+
+
+@given(
+    pts=st.lists(
+        st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=5, max_size=5, unique=True
+    ),
+    sig=st.lists(st.floats(0.01, 1.0), min_size=4, max_size=4),
+    vis=st.lists(st.booleans(), min_size=4, max_size=4),
+)
+def test_crlb_series_equals_the_bound_instant_by_instant(
+    pts: list[tuple[float, float]], sig: list[float], vis: list[bool]
+) -> None:
+    # The vectorised series against teamd.localize.crlb, one instant at a time.
+    p = np.array(pts[:1])
+    anchors = np.array([pts[1:]])
+    visible = np.array([vis])
+    bound, valid = em.crlb_series(p, anchors, visible, np.array([sig]))
+    sel = np.array(vis)
+    want = em.crlb_rmse_m(anchors[0, sel], p[0], np.array(sig)[sel]) if sel.sum() >= 3 else math.inf
+    if math.isfinite(want) and want < 1e4:
+        assert bound[0] == pytest.approx(want, rel=1e-6)
+    elif not math.isfinite(want):
+        assert not valid[0]

@@ -8,11 +8,13 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from teamd.eval import harness
 from teamd.eval.harness import EvalSettings, run, targets
 from teamd.eval.slam import mrpt_missing
+from teamd.sim.logs import RobotLog, SensorLog
 
 pytestmark = pytest.mark.slow
 
@@ -22,6 +24,7 @@ def _settings(tmp: Path, **kw: Any) -> EvalSettings:
     return EvalSettings.quick_subset(tmp, **{"duration_s": 90.0, "map_checkpoints": 3, **kw})
 
 
+@pytest.mark.timeout(300)
 def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None:
     s = _settings(tmp_path / "eval")
     md_path = run(s)
@@ -29,14 +32,31 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
     md = md_path.read_text()
     rows = results["methods"]
 
-    # Every mission of the matrix has its TEAM row, and its outputs on disk.
-    for hz in s.lidar_rates_hz:
-        for est in s.estimators:
-            hit = [r for r in rows if (r["label"], r["lidar_hz"]) == (f"TEAM-{est}", hz)]
-            assert len(hit) == 1
-            key = harness.run_key("corridor", est, "tdma", hz)
-            for name in ("trajectories.csv", "metrics.json", "merged.yaml", "logs/meta.json"):
-                assert (s.out_dir / "runs" / key / name).is_file()
+    # Missions run at 5 Hz only, with their outputs on disk; every (estimator, rate) has
+    # its TEAM row, the 0.1 Hz ones derived from the 5 Hz mission's scans.
+    assert sorted(p.name for p in (s.out_dir / "runs").iterdir()) == [
+        harness.run_key("corridor", est, "tdma", 5.0) for est in sorted(s.estimators)
+    ]
+    for est in s.estimators:
+        key = harness.run_key("corridor", est, "tdma", 5.0)
+        for name in ("trajectories.csv", "metrics.json", "merged.yaml", "logs/meta.json"):
+            assert (s.out_dir / "runs" / key / name).is_file()
+        assert (s.out_dir / "runs" / key / "seen_truth.npz").is_file()
+        (top,) = [r for r in rows if (r["label"], r["lidar_hz"]) == (f"TEAM-{est}", 5.0)]
+        (low,) = [r for r in rows if (r["label"], r["lidar_hz"]) == (f"TEAM-{est}", 0.1)]
+        assert low["derived_from"] == key
+        assert low["loc"] == top["loc"]  # the same mission's poses
+        # A 0.1 Hz LiDAR over 90 s scans at 10, 20, ..., 90 s: 9 scans per robot.
+        assert low["agent_counters"]["all"]["scans"] == 9 * s.robots
+        assert 0 < low["agent_counters"]["all"]["scans_integrated"] <= 9 * s.robots
+        # The agents' rule replayed offline rebuilds the sink's map to a few per cent.
+        check = top["replay_agent_rule"]
+        explored_cells = top["map_final"]["explored_area_m2"] / 0.05**2
+        assert check["cells_differing_from_sink"] <= 0.1 * explored_cells
+        # The seen region is part of the whole world: fewer truth cells, less error.
+        mf = top["map_final"]
+        assert mf["absolute_pixel_error"] < mf["world_absolute_pixel_error"]
+        assert mf["coverage"] > mf["world_coverage"]
     slam_rows = [r for r in rows if r["label"].startswith("RBPF-")]
     if mrpt_missing() is None:
         # Both particle counts at 5 Hz, the larger one also at 0.1 Hz.
@@ -76,9 +96,12 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
     for t in results["targets"]:
         assert t["met"] is None or t["met"] == (t["ratio"] <= t["limit"])
     assert results["command"] in md
+    assert "throttled offline, same poses" in md
     assert results["wall_s"]["total"] < 180
+    assert set(results["cpu_s"]) == set(results["wall_s"])
 
 
+@pytest.mark.timeout(200)
 def test_slam_rows_skip_with_a_reason_when_mrpt_is_absent(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -132,3 +155,46 @@ def test_targets_from_hand_made_rows() -> None:
     assert got["map error TEAM-ekf 0.1 Hz / 5 Hz"] == (pytest.approx(2.0), False)
     assert got["loc RMSE TEAM-ekf / CRLB (≥3 LOS anchors)"] == (pytest.approx(1.2), True)
     assert got["wall time / limit"] == (pytest.approx(0.5), True)
+
+
+def _synthetic_log(n_scans: int, rate_hz: float) -> SensorLog:
+    beams = np.arange(8) * (2 * np.pi / 8)
+    robots = {}
+    for rid in (0, 1):
+        t = np.arange(1, n_scans + 1) / rate_hz
+        poses = np.c_[0.01 * t, np.full_like(t, float(rid)), np.zeros_like(t)]
+        robots[rid] = RobotLog(
+            robot_id=rid,
+            start_pose=np.array([0.0, float(rid), 0.0]),
+            n_beams=8,
+            odom_t_s=t,
+            odom_pose=poses,
+            odom_twist=np.tile([0.01, 0.0], (n_scans, 1)),
+            true_pose=poses,
+            scan_t_s=t,
+            scan_ranges_m=np.full((n_scans, 8), 1.0 + rid, dtype=np.float32),
+            scan_odom_pose=poses,
+            scan_true_pose=poses,
+        )
+    meta = {"world": "synthetic", "params": {"lidar_rate_hz": rate_hz}, "lidar_max_m": 3.5}
+    return SensorLog(meta, beams, robots)
+
+
+def test_throttled_log_keeps_every_period_s_scans_and_all_odometry() -> None:
+    slog = _synthetic_log(n_scans=5 * 95, rate_hz=5.0)  # 95 s at 5 Hz
+    lo = harness._throttled(slog, 0.1)
+    assert lo.meta["params"]["lidar_rate_hz"] == 0.1
+    assert slog.meta["params"]["lidar_rate_hz"] == 5.0  # the original is untouched
+    for rid in (0, 1):
+        r, full = lo.robots[rid], slog.robots[rid]
+        np.testing.assert_allclose(r.scan_t_s, np.arange(1, 10) * 10.0)
+        assert r.scan_ranges_m.shape == (9, 8)
+        np.testing.assert_allclose(r.scan_true_pose[:, 0], 0.01 * r.scan_t_s)
+        assert r.scan_ranges_m[0, 0] == pytest.approx(1.0 + rid)
+        assert r.odom_t_s.shape == full.odom_t_s.shape  # odometry kept for rbpf-slam
+
+
+def test_slam_rows_cover_every_count_at_5_hz_and_the_largest_below() -> None:
+    s = EvalSettings(slam_particles=(50, 1), lidar_rates_hz=(5.0, 0.1))
+    assert harness._slam_configs(s) == [(50, 5.0), (1, 5.0), (50, 0.1)]
+    assert harness._slam_configs(s.model_copy(update={"slam_particles": ()})) == []

@@ -30,14 +30,23 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
+import heapq
 import json
 import logging
 import math
+import multiprocessing
 import shlex
 import sys
 import time
-from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import (
+    FIRST_COMPLETED,
+    Future,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    wait,
+)
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -47,7 +56,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from teamd.agent import PoseHistory
-from teamd.errors import ConfigError
+from teamd.errors import ConfigError, MeshError
 from teamd.eval import metrics as em
 from teamd.eval.slam import (
     MrptError,
@@ -99,7 +108,8 @@ class EvalSettings(BaseModel):
     slam_particles: tuple[int, ...] = (50, 1)
     # 2 = pfOptimalProposal (MRPT's "ICP-based, Grisetti's method"); 3 = pfAuxiliaryPFOptimal.
     slam_pf_algorithm: Literal[2, 3] = 2
-    slam_jobs: int = Field(2, ge=1)
+    # CPU-heavy jobs at once (missions, rbpf-slam runs): one per core.
+    jobs: int = Field(2, ge=1)
     map_checkpoints: int = Field(25, ge=2)
     quick: bool = False
     command: str = ""  # recorded in RESULTS.md; the CLI fills it in
@@ -221,37 +231,94 @@ def _checkpoints(duration_s: float, n: int) -> FloatArray:
 
 def _scan_table(
     slog: SensorLog, poses: dict[int, FloatArray]
-) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.float32]]:
-    """All robots' scans in one table: times, robot ids, the given poses, ranges."""
-    ts, who, ps, rs = [], [], [], []
+) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """All robots' scans in one table: times, robot ids, the given poses, ranges, and whether
+    the robot was driving."""
+    ts, who, ps, rs, mv = [], [], [], [], []
     for rid in slog.robot_ids:
         rl = slog.robots[rid]
         ts.append(rl.scan_t_s)
         who.append(np.full(rl.n_scans, rid, dtype=np.float64))
         ps.append(poses[rid])
         rs.append(rl.scan_ranges_m)
-    return np.concatenate(ts), np.concatenate(who), np.concatenate(ps), np.concatenate(rs)
+        if rl.odom_t_s.shape[0]:
+            mv.append(em.moving_at(rl.scan_t_s, rl.odom_t_s, rl.odom_twist))
+        else:
+            mv.append(np.zeros(rl.n_scans, dtype=np.bool_))
+    return (
+        np.concatenate(ts),
+        np.concatenate(who),
+        np.concatenate(ps),
+        np.concatenate(rs),
+        np.concatenate(mv),
+    )
 
 
 def _replay(
     truth: TruthGrid,
     slog: SensorLog,
     poses: dict[int, FloatArray],
-    duration_s: float,
-    n_checkpoints: int,
+    checkpoints_s: FloatArray,
+    *,
+    agent_rule: bool = False,
 ) -> tuple[list[em.MapSample], em.ScanReplay]:
-    replay = em.ScanReplay(
+    """Replay ``slog``'s scans at ``poses`` (per robot, one per scan): the thinned common rule
+    for map-error curves, or the agent's own rule (what ``Agent._lidar`` integrates)."""
+    args = (
         truth,
         slog.beam_angles_rad,
         float(slog.meta.get("lidar_max_m", 3.5)),
         float(slog.meta.get("lidar_min_m", 0.12)),
     )
-    t, who, P, R = _scan_table(slog, poses)
-    return replay.run(t, who, P, R, _checkpoints(duration_s, n_checkpoints)), replay
+    replay = em.ScanReplay.agent_rule(*args) if agent_rule else em.ScanReplay(*args)
+    t, who, P, R, moving = _scan_table(slog, poses)
+    return replay.run(t, who, P, R, checkpoints_s, moving), replay
 
 
-def _map_final_dict(grid: OccupancyGrid, truth: TruthGrid) -> dict[str, float]:
-    err = compare_maps(grid, truth)
+@dataclass(frozen=True)
+class Truths:
+    """The two truth images a map is scored against (:func:`teamd.eval.metrics.visible_truth`).
+
+    ``world``: the whole reachable environment. ``seen``: its part the run's LiDARs covered
+    from the true poses (every method on the same logs is held to the same cells)."""
+
+    world: TruthGrid
+    seen: TruthGrid
+
+
+def world_truth(world: World) -> TruthGrid:
+    """The reachable free space of ``world`` and its wall faces (the rest truth-unknown)."""
+    starts = [(r.x_m, r.y_m) for r in world.scenario.robots]
+    return em.visible_truth(np.asarray(world.occupied), world.resolution_m, world.origin_xy, starts)
+
+
+def seen_truth(whole: TruthGrid, slog: SensorLog) -> TruthGrid:
+    """``whole`` restricted to what the log's scans covered from the true poses."""
+    poses = {rid: slog.robots[rid].scan_true_pose for rid in slog.robot_ids}
+    end = max((float(r.scan_t_s[-1]) for r in slog.robots.values() if r.n_scans), default=0.0)
+    _, replay = _replay(whole, slog, poses, np.array([end]))
+    return em.restrict_truth(whole, em.observed_region(whole, replay.merged()))
+
+
+def _save_region(path: Path, truth: TruthGrid) -> None:
+    free = truth.free if truth.free is not None else ~truth.occupied
+    np.savez_compressed(path, occupied=truth.occupied, free=free)
+
+
+def _load_seen(path: Path, whole: TruthGrid) -> TruthGrid:
+    try:
+        with np.load(path) as z:
+            occ, free = z["occupied"], z["free"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the seen-region truth: {exc}") from exc
+    if occ.shape != whole.occupied.shape:
+        raise ConfigError(f"{path}: truth shape {occ.shape}, world {whole.occupied.shape}")
+    return TruthGrid(occ, whole.resolution_m, whole.origin_xy, free=free)
+
+
+def _map_final_dict(grid: OccupancyGrid, truths: Truths) -> dict[str, float]:
+    err = compare_maps(grid, truths.seen)
+    whole = compare_maps(grid, truths.world)
     return {
         "absolute_pixel_error": float(err.absolute_pixel_error),
         "normalised": err.normalised,
@@ -259,26 +326,50 @@ def _map_final_dict(grid: OccupancyGrid, truth: TruthGrid) -> dict[str, float]:
         "known_error": err.known_error,
         "occupied_f1": err.occupied_f1,
         "explored_area_m2": grid.explored_area_m2(),
+        "world_absolute_pixel_error": float(whole.absolute_pixel_error),
+        "world_normalised": whole.normalised,
+        "world_coverage": whole.coverage,
     }
 
 
-def _truth(world: World) -> TruthGrid:
-    return TruthGrid(np.asarray(world.occupied), world.resolution_m, world.origin_xy)
+def _throttled(slog: SensorLog, rate_hz: float) -> SensorLog:
+    """``slog`` with only the scans a ``rate_hz`` LiDAR would have delivered (odometry, ranges
+    and truth untouched): the paper's throttle experiment, offline."""
+    robots = {}
+    for rid, rl in slog.robots.items():
+        k = em.throttle_indices(rl.scan_t_s, rate_hz)
+        robots[rid] = dataclasses.replace(
+            rl,
+            scan_t_s=rl.scan_t_s[k],
+            scan_ranges_m=rl.scan_ranges_m[k],
+            scan_odom_pose=rl.scan_odom_pose[k],
+            scan_true_pose=rl.scan_true_pose[k],
+        )
+    params = {**slog.meta.get("params", {}), "lidar_rate_hz": rate_hz}
+    return SensorLog({**slog.meta, "params": params}, slog.beam_angles_rad, robots)
 
 
-def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> MethodResult:
-    """TEAM's figures on one mission."""
+def team_results(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> list[MethodResult]:
+    """TEAM's figures on one mission at the top LiDAR rate, then at each lower rate of
+    ``s.lidar_rates_hz`` from the same mission's scans throttled offline (same poses)."""
     traj = _read_trajectories(run.out_dir / "trajectories.csv")
     per_t = {rid: a[:, 0] for rid, a in traj.items()}
     per_e = {rid: em.position_errors(a[:, 1:3], a[:, 4:6]) for rid, a in traj.items()}
     loc, per_robot, curve = _loc_summary(per_t, per_e)
-    truth = _truth(world)
-    # TEAM's pose at each scan, from the mission's pose samples (the agents' estimates).
-    poses = {
-        rid: em.interp_poses(slog.robots[rid].scan_t_s, traj[rid][:, 0], traj[rid][:, 4:7])
-        for rid in slog.robot_ids
-    }
-    curve_map, replay = _replay(truth, slog, poses, s.duration_s, s.map_checkpoints)
+    whole = world_truth(world)
+    truths = Truths(whole, seen_truth(whole, slog))
+    _save_region(run.out_dir / "seen_truth.npz", truths.seen)
+    cps = _checkpoints(s.duration_s, s.map_checkpoints)
+
+    def poses_of(log_: SensorLog) -> dict[int, FloatArray]:
+        # TEAM's pose at each scan, from the mission's pose samples (the agents' estimates).
+        return {
+            rid: em.interp_poses(log_.robots[rid].scan_t_s, traj[rid][:, 0], traj[rid][:, 4:7])
+            for rid in log_.robot_ids
+        }
+
+    curve_map, replay = _replay(truths.seen, slog, poses_of(slog), cps)
+    _, own = _replay(truths.seen, slog, poses_of(slog), cps[-1:], agent_rule=True)
     merged_yaml = run.out_dir / "merged.yaml"
     if merged_yaml.is_file():
         merged = OccupancyGrid.load_map_server(merged_yaml)
@@ -286,12 +377,13 @@ def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> Met
         # The sink writes no map file when no robot sent a tile (e.g. a very short run).
         log.warning("%s: no merged map; TEAM's map is empty", run.out_dir)
         merged = OccupancyGrid(GridConfig(resolution_m=world.resolution_m))
-    final = {k: float(v) for k, v in run.metrics["map"].items() if isinstance(v, int | float)}
+    own_grid = own.merged()
+    own_final = _map_final_dict(own_grid, truths)
     agents = run.metrics.get("agents", {})
     counters = {rid: a.get("counters", {}) for rid, a in agents.items() if isinstance(a, dict)}
     crlb = _crlb(world, traj)
     label = f"TEAM-{run.estimator}"
-    return MethodResult(
+    top = MethodResult(
         label=label,
         world=run.world,
         mode=run.mode,
@@ -299,7 +391,7 @@ def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> Met
         loc=loc,
         loc_per_robot=per_robot,
         loc_curve=curve,
-        map_final=final,
+        map_final=_map_final_dict(merged, truths),
         map_curve=curve_map,
         map_grid=merged,
         extra={
@@ -308,8 +400,52 @@ def team_result(run: Run, world: World, slog: SensorLog, s: EvalSettings) -> Met
             "agent_counters": counters,
             "wall_s": float(run.metrics.get("wall_s", math.nan)),
             "replay_integrate_ms_median": _median_ms(replay.integrate_s),
+            # The agents' rule replayed offline: the 5 Hz reference of the throttle rows,
+            # and a check that the replay rebuilds the sink's map.
+            "replay_agent_rule": {
+                **own_final,
+                "integrated": own.integrated,
+                "cells_differing_from_sink": _differing_cells(own_grid, merged, truths.seen),
+            },
         },
     )
+    out = [top]
+    for hz in sorted(s.lidar_rates_hz, reverse=True):
+        if hz >= run.lidar_hz:
+            continue
+        lo = _throttled(slog, hz)
+        lo_curve, lo_replay = _replay(truths.seen, lo, poses_of(lo), cps, agent_rule=True)
+        grid = lo_replay.merged()
+        n_scans = sum(r.n_scans for r in lo.robots.values())
+        out.append(
+            MethodResult(
+                label=label,
+                world=run.world,
+                mode=run.mode,
+                lidar_hz=hz,
+                loc=loc,
+                loc_per_robot=per_robot,
+                loc_curve=curve,
+                map_final=_map_final_dict(grid, truths),
+                map_curve=lo_curve,
+                map_grid=grid,
+                extra={
+                    "estimator": run.estimator,
+                    "crlb": crlb,
+                    "derived_from": run.key,
+                    "agent_counters": {
+                        "all": {"scans": n_scans, "scans_integrated": lo_replay.integrated}
+                    },
+                    "wall_s": 0.0,
+                },
+            )
+        )
+    return out
+
+
+def _differing_cells(a: OccupancyGrid, b: OccupancyGrid, truth: TruthGrid) -> int:
+    """Cells of ``truth``'s lattice whose class (unknown/free/occupied) differs between maps."""
+    return int(np.count_nonzero(em.classes_on_truth(truth, a) != em.classes_on_truth(truth, b)))
 
 
 def _median_ms(values_s: Sequence[float]) -> float:
@@ -326,18 +462,26 @@ def _crlb(world: World, traj: dict[int, FloatArray]) -> dict[str, Any]:
     true = np.stack([traj[r][:n, 1:3] for r in ids])  # (R, n, 2)
     est = np.stack([traj[r][:n, 4:6] for r in ids])
     t = traj[ids[0]][:n, 0]
-    all_err, all_bound, all_t = [], [], []
+    all_err, all_bound, all_anchor, all_t = [], [], [], []
     for i in range(len(ids)):
         others = [j for j in range(len(ids)) if j != i]
         P = true[i]
         anchors = np.transpose(true[others], (1, 0, 2))  # (n, k, 2)
         los = np.stack([world.line_of_sight_many(P, true[j]) for j in others], axis=1)  # (n, k)
         bound, valid = em.crlb_series(P, anchors, los, sigma, CRLB_MIN_ANCHORS)
+        # The same with each anchor's own position error (known here from the truth) as
+        # extra range noise: an isotropic error of e m moves a range by e/√2 m rms. TEAM's
+        # anchors are robots placed by earlier fixes, so this is what a fix could reach.
+        a_err = np.stack([em.position_errors(true[j], est[j]) for j in others], axis=1)
+        sigma_a = np.sqrt(sigma**2 + 0.5 * a_err**2)
+        bound_a, _ = em.crlb_series(P, anchors, los, sigma_a, CRLB_MIN_ANCHORS)
         err = em.position_errors(P, est[i])
         all_err.append(err[valid])
         all_bound.append(bound[valid])
+        all_anchor.append(bound_a[valid])
         all_t.append(t[valid])
     e, b, tt = np.concatenate(all_err), np.concatenate(all_bound), np.concatenate(all_t)
+    ba = np.concatenate(all_anchor)
     out: dict[str, Any] = {
         "sigma_m": sigma,
         "valid_fraction": float(e.size / (n * len(ids))),
@@ -346,15 +490,24 @@ def _crlb(world: World, traj: dict[int, FloatArray]) -> dict[str, Any]:
         return out
     rmse = em.rmse(e)
     bound_rms = em.rmse(b)
+    anchor_rms = em.rmse(ba)
     tb, eb = em.binned(tt, e, CRLB_BIN_S, "rms")
     _, bb = em.binned(tt, b, CRLB_BIN_S, "rms")
+    _, bab = em.binned(tt, ba, CRLB_BIN_S, "rms")
     ratio_bins = eb / bb
     out.update(
         {
             "rmse_m": rmse,
             "bound_rms_m": bound_rms,
             "ratio": rmse / bound_rms,
-            "curve": {"t_s": tb.tolist(), "rmse_m": eb.tolist(), "bound_m": bb.tolist()},
+            "bound_with_anchor_errors_rms_m": anchor_rms,
+            "ratio_with_anchor_errors": rmse / anchor_rms,
+            "curve": {
+                "t_s": tb.tolist(),
+                "rmse_m": eb.tolist(),
+                "bound_m": bb.tolist(),
+                "bound_with_anchor_errors_m": bab.tolist(),
+            },
             "bins_within_1_5": float(np.mean(ratio_bins <= 1.5)),
         }
     )
@@ -367,6 +520,7 @@ def slam_result(
     slog: SensorLog,
     results: dict[int, SlamResult],
     s: EvalSettings,
+    truths: Truths,
 ) -> MethodResult:
     """RBPF's figures from its per-robot runs on ``run``'s logs."""
     per_t, per_e, poses = {}, {}, {}
@@ -386,13 +540,13 @@ def slam_result(
             em.grid_from_probability_image(res.map_gray, res.map_limits_m, rl.start_pose, cfg)
         )
     loc, per_robot, curve = _loc_summary(per_t, per_e)
-    truth = _truth(world)
     merged = merge(grids, config=cfg)
-    curve_map, _ = _replay(truth, slog, poses, s.duration_s, s.map_checkpoints)
+    cps = _checkpoints(s.duration_s, s.map_checkpoints)
+    curve_map, _ = _replay(truths.seen, slog, poses, cps)
     particles = next(iter(results.values())).particles
     steps = np.concatenate([r.step_ms for r in results.values()])
     ins = np.concatenate([r.inserted for r in results.values()])
-    # A step where the PF ran costs milliseconds; one it skips (moved < 0.2 m / 10°) a few µs.
+    # A step where the PF ran costs milliseconds; one it skips (moved too little) a few µs.
     processed = steps > 0.1
     timing = {
         "steps": int(steps.size),
@@ -411,7 +565,7 @@ def slam_result(
         loc=loc,
         loc_per_robot=per_robot,
         loc_curve=curve,
-        map_final=_map_final_dict(merged, truth),
+        map_final=_map_final_dict(merged, truths),
         map_curve=curve_map,
         map_grid=merged,
         extra={"particles": particles, "timing": timing},
@@ -516,36 +670,151 @@ def _mission(s: EvalSettings, world: str, est: Estimator, mode: Mode, hz: float)
         sample_hz=10.0,
     )
     log.info("mission %s", out.name)
-    result = asyncio.run(mission(ms))
+    for attempt in (1, 2):
+        try:
+            result = asyncio.run(mission(ms))
+            break
+        except MeshError as exc:
+            # Free ports are picked per mission; a parallel mission can take one first.
+            if attempt == 2:
+                raise
+            log.warning("mission %s: %s; retrying once on new ports", out.name, exc)
     return Run(world, est, mode, hz, out, dict(result.metrics))
 
 
-def _slam_runs(
-    s: EvalSettings, run: Run, slog: SensorLog, particles: int, converter: Path
-) -> dict[int, SlamResult]:
-    base = s.out_dir / "slam" / f"{run.world}-{run.mode}-{run.lidar_hz:g}hz-p{particles}"
-    settings = SlamSettings(
-        particles=particles, max_range_m=float(slog.meta.get("lidar_max_m", 3.5))
+@dataclass
+class MissionOutput:
+    """What a mission job sends back: its run, TEAM's rows (top rate and throttled), the CPU
+    per scan measured on its logs, and where its wall time went."""
+
+    run: Run
+    methods: list[MethodResult]
+    cpu: dict[str, float]
+    mission_s: float
+    analysis_s: float
+    mission_cpu_s: float
+    analysis_cpu_s: float
+
+
+def mission_job(
+    s: EvalSettings, world: str, est: Estimator, mode: Mode, log_level: int = logging.WARNING
+) -> MissionOutput:
+    """One mission at the top LiDAR rate and TEAM's analysis of it (run in a worker process)."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=log_level, format="%(name)s: %(message)s")
+    t0, c0 = time.monotonic(), time.process_time()
+    run_ = _mission(s, world, est, mode, max(s.lidar_rates_hz))
+    t1, c1 = time.monotonic(), time.process_time()
+    w = load_world(world, seed=s.seed, n_robots=s.robots)
+    slog = read_sensor_log(run_.out_dir / "logs")
+    methods = team_results(run_, w, slog, s)
+    cpu = team_cpu(slog, est, world_truth(w))
+    return MissionOutput(
+        run_,
+        methods,
+        cpu,
+        mission_s=t1 - t0,
+        analysis_s=time.monotonic() - t1,
+        mission_cpu_s=c1 - c0,
+        analysis_cpu_s=time.process_time() - c1,
     )
 
-    def one(rid: int) -> SlamResult:
-        carmen = write_carmen(slog, rid, base / f"robot_{rid}" / "robot.log")
-        return run_rbpf_slam(carmen, base / f"robot_{rid}", settings, converter, robot_id=rid)
 
-    with ThreadPoolExecutor(max_workers=s.slam_jobs) as pool:
-        done = list(pool.map(one, slog.robot_ids))
-    return {r.robot_id: r for r in done}
+@dataclass(frozen=True)
+class _SlamConfig:
+    run_key: str
+    particles: int
+    lidar_hz: float
+
+    @property
+    def name(self) -> str:
+        world, _est, mode, _hz = self.run_key.split("-", 3)
+        return f"{world}-{mode}-{self.lidar_hz:g}hz-p{self.particles}"
+
+
+def _slam_robot(
+    s: EvalSettings, slog: SensorLog, cfg: _SlamConfig, rid: int, converter: Path
+) -> SlamResult:
+    base = s.out_dir / "slam" / cfg.name / f"robot_{rid}"
+    settings = SlamSettings(
+        particles=cfg.particles,
+        pf_algorithm=s.slam_pf_algorithm,
+        max_range_m=float(slog.meta.get("lidar_max_m", 3.5)),
+    )
+    carmen = write_carmen(slog, rid, base / "robot.log")
+    return run_rbpf_slam(carmen, base, settings, converter, robot_id=rid)
+
+
+def _slam_configs(s: EvalSettings) -> list[tuple[int, float]]:
+    """(particles, LiDAR Hz) of the SLAM rows: every count at the top rate, the largest count
+    also at the lower rates."""
+    if not s.slam_particles:
+        return []
+    top_hz, top_p = max(s.lidar_rates_hz), max(s.slam_particles)
+    out = [(p, top_hz) for p in sorted(s.slam_particles, reverse=True)]
+    out += [(top_p, hz) for hz in sorted(s.lidar_rates_hz, reverse=True) if hz != top_hz]
+    return out
+
+
+class _Scheduler:
+    """At most ``jobs`` CPU-heavy jobs at a time: missions in worker processes (a fresh one per
+    mission: each opens its own Zenoh sessions), rbpf-slam runs as subprocesses waited on by
+    threads. Queued jobs start in priority order (missions, then the costliest SLAM runs)."""
+
+    def __init__(self, jobs: int) -> None:
+        self.jobs = jobs
+        self.procs = ProcessPoolExecutor(
+            max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), max_tasks_per_child=1
+        )
+        self.threads = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="rbpf")
+        self.queue: list[tuple[tuple[float, ...], int, Callable[[], Future[Any]], Any]] = []
+        self.running: dict[Future[Any], Any] = {}
+        self._seq = 0
+
+    def push(self, priority: tuple[float, ...], start: Callable[[], Future[Any]], tag: Any) -> None:
+        heapq.heappush(self.queue, (priority, self._seq, start, tag))
+        self._seq += 1
+
+    def process(self, fn: Callable[..., Any], *args: Any) -> Callable[[], Future[Any]]:
+        return lambda: self.procs.submit(fn, *args)
+
+    def thread(self, fn: Callable[..., Any], *args: Any) -> Callable[[], Future[Any]]:
+        return lambda: self.threads.submit(fn, *args)
+
+    def next_done(self) -> list[tuple[Any, Future[Any]]]:
+        """Start what fits, then wait for at least one job; [] when nothing is left."""
+        while self.queue and len(self.running) < self.jobs:
+            _, _, start, tag = heapq.heappop(self.queue)
+            self.running[start()] = tag
+        if not self.running:
+            return []
+        done, _ = wait(list(self.running), return_when=FIRST_COMPLETED)
+        return [(self.running.pop(f), f) for f in done]
+
+    def close(self) -> None:
+        for f in self.running:
+            f.cancel()
+        self.procs.shutdown(wait=True, cancel_futures=True)
+        self.threads.shutdown(wait=True, cancel_futures=True)
 
 
 def run(s: EvalSettings) -> Path:
-    """Run the matrix and write the results directory; returns the path of RESULTS.md."""
+    """Run the matrix and write the results directory; returns the path of RESULTS.md.
+
+    Missions run only at the top LiDAR rate; the lower rates' rows come from their scans
+    throttled offline (the LiDAR feeds only the map and the drive's obstacle check, which the
+    paper's throttle experiment also left at full rate). Up to ``s.jobs`` missions and
+    rbpf-slam runs go at once.
+    """
     t_start = time.monotonic()
     s.out_dir.mkdir(parents=True, exist_ok=True)
     worlds = {w: load_world(w, seed=s.seed, n_robots=s.robots) for w in s.worlds}
+    wholes = {w: world_truth(worlds[w]) for w in s.worlds}
     methods: list[MethodResult] = []
     cpu: dict[str, Any] = {}
     skipped: list[str] = []
     wall: dict[str, float] = {}
+    busy: dict[str, float] = {}  # CPU s of the same jobs
     reason = mrpt_missing() if s.slam else "SLAM rows disabled (slam=False)"
     converter: Path | None = None
     if reason is None:
@@ -556,44 +825,112 @@ def run(s: EvalSettings) -> Path:
     if reason is not None:
         log.warning("%s; the SLAM rows are skipped", reason)
         skipped.append(reason)
-    top = max(s.slam_particles) if s.slam_particles else 0
-    for w in s.worlds:
-        world = worlds[w]
-        for mode in s.modes:
-            for hz in s.lidar_rates_hz:
+
+    level = logging.getLogger().getEffectiveLevel()
+    sched = _Scheduler(s.jobs)
+    runs: dict[str, Run] = {}
+    slam_done: dict[_SlamConfig, dict[int, SlamResult | None]] = {}
+    slam_logs: dict[_SlamConfig, SensorLog] = {}
+    try:
+        for w in s.worlds:
+            for mode in s.modes:
                 for est in s.estimators:
-                    t0 = time.monotonic()
-                    run_ = _mission(s, w, est, mode, hz)
-                    wall[run_.key] = time.monotonic() - t0
-                    slog = read_sensor_log(run_.out_dir / "logs")
-                    methods.append(team_result(run_, world, slog, s))
-                    if hz == max(s.lidar_rates_hz):
-                        cpu[f"{w}-{mode}-TEAM-{est}"] = team_cpu(slog, est, _truth(world))
-                    if est != REFERENCE_ESTIMATOR or converter is None:
-                        continue
-                    for p in s.slam_particles:
-                        if hz != max(s.lidar_rates_hz) and p != top:
-                            continue
-                        t0 = time.monotonic()
-                        res = _slam_runs(s, run_, slog, p, converter)
-                        wall[f"{w}-{mode}-{hz:g}hz-rbpf{p}"] = time.monotonic() - t0
-                        m = slam_result(run_, world, slog, res, s)
+                    sched.push(
+                        (0.0,), sched.process(mission_job, s, w, est, mode, level), ("mission",)
+                    )
+        while batch := sched.next_done():
+            for tag, fut in batch:
+                if tag[0] == "mission":
+                    out: MissionOutput = fut.result()
+                    runs[out.run.key] = out.run
+                    methods.extend(out.methods)
+                    cpu[f"{out.run.world}-{out.run.mode}-TEAM-{out.run.estimator}"] = out.cpu
+                    wall[out.run.key] = out.mission_s
+                    wall[f"{out.run.key} TEAM analysis"] = out.analysis_s
+                    busy[out.run.key] = out.mission_cpu_s
+                    busy[f"{out.run.key} TEAM analysis"] = out.analysis_cpu_s
+                    if out.run.estimator == REFERENCE_ESTIMATOR and converter is not None:
+                        _queue_slam(s, sched, out.run, converter, slam_logs)
+                    continue
+                _, cfg, rid = tag
+                try:
+                    res = fut.result()
+                except MrptError as exc:
+                    log.error("rbpf-slam %s robot %d: %s", cfg.name, rid, exc)
+                    skipped.append(f"{cfg.name} robot {rid}: {exc}")
+                    slam_done.setdefault(cfg, {})[rid] = None
+                else:
+                    slam_done.setdefault(cfg, {})[rid] = res
+                    wall[f"{cfg.name} robot {rid}"] = res.wall_s
+                    # rbpf-slam's own per-step times: its CPU, near enough (one thread).
+                    busy[f"{cfg.name} robot {rid}"] = float(res.step_ms.sum()) / 1e3
+                slog = slam_logs[cfg]
+                if len(slam_done[cfg]) == len(slog.robot_ids):
+                    per_robot = {k: v for k, v in slam_done[cfg].items() if v is not None}
+                    if len(per_robot) == len(slog.robot_ids):
+                        run_ = runs[cfg.run_key]
+                        seen = _load_seen(run_.out_dir / "seen_truth.npz", wholes[run_.world])
+                        truths = Truths(wholes[run_.world], seen)
+                        m = slam_result(run_, worlds[run_.world], slog, per_robot, s, truths)
+                        m.lidar_hz = cfg.lidar_hz
                         methods.append(m)
-                        if hz == max(s.lidar_rates_hz):
-                            cpu[f"{w}-{mode}-RBPF-{p}"] = m.extra["timing"]
+                        if cfg.lidar_hz == max(s.lidar_rates_hz):
+                            cpu[f"{run_.world}-{run_.mode}-RBPF-{cfg.particles}"] = m.extra[
+                                "timing"
+                            ]
+                    del slam_logs[cfg]
+    finally:
+        sched.close()
+    methods.sort(key=_method_order(s))
     wall_total = time.monotonic() - t_start
-    results = {
+    results: dict[str, Any] = {
         "settings": json.loads(s.model_dump_json()),
+        "slam_settings": SlamSettings(pf_algorithm=s.slam_pf_algorithm).model_dump(),
         "command": s.command or _default_command(s),
         "python": sys.version.split()[0],
         "skipped": skipped,
         "methods": [m.row() for m in methods],
         "cpu": cpu,
         "wall_s": {**wall, "total": wall_total},
+        "cpu_s": {**busy, "total": sum(busy.values())},
     }
     results["targets"] = targets(results)
     (s.out_dir / "results.json").write_text(json.dumps(results, indent=2, default=float) + "\n")
     return write_report(s.out_dir, results, methods, worlds)
+
+
+def _queue_slam(
+    s: EvalSettings,
+    sched: _Scheduler,
+    run_: Run,
+    converter: Path,
+    slam_logs: dict[_SlamConfig, SensorLog],
+) -> None:
+    slog = read_sensor_log(run_.out_dir / "logs")
+    for particles, hz in _slam_configs(s):
+        cfg = _SlamConfig(run_.key, particles, hz)
+        log_ = slog if hz >= run_.lidar_hz else _throttled(slog, hz)
+        slam_logs[cfg] = log_
+        n_scans = sum(r.n_scans for r in log_.robots.values())
+        for rid in log_.robot_ids:
+            sched.push(
+                (1.0, -particles * n_scans),
+                sched.thread(_slam_robot, s, log_, cfg, rid, converter),
+                ("slam", cfg, rid),
+            )
+
+
+def _method_order(s: EvalSettings) -> Callable[[MethodResult], tuple[Any, ...]]:
+    worlds, modes = list(s.worlds), [str(m) for m in s.modes]
+    labels = [f"TEAM-{e}" for e in s.estimators] + [
+        f"RBPF-{p}" for p in sorted(s.slam_particles, reverse=True)
+    ]
+
+    def key(m: MethodResult) -> tuple[Any, ...]:
+        lab = labels.index(m.label) if m.label in labels else len(labels)
+        return (worlds.index(m.world), modes.index(m.mode), -m.lidar_hz, lab)
+
+    return key
 
 
 def _default_command(s: EvalSettings) -> str:
@@ -611,6 +948,14 @@ def _find(rows: list[dict[str, Any]], **kw: Any) -> dict[str, Any] | None:
         if all(r.get(k) == v for k, v in kw.items()):
             return r
     return None
+
+
+def _ratio(a: dict[str, Any] | None, b: dict[str, Any] | None, key: str) -> float | None:
+    """``a``'s final-map figure ``key`` over ``b``'s (None if either is missing or b's is 0)."""
+    if not a or not b or key not in a["map_final"] or key not in b["map_final"]:
+        return None
+    den = float(b["map_final"][key])
+    return float(a["map_final"][key]) / den if den > 0 else None
 
 
 def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -649,13 +994,13 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
                 add(f"max loc error {team} / {top}", w, mode, v, 0.5)
             if w in ("corridor", "ymaze"):
                 lim = 0.72 if w == "corridor" else 1.0
-                v = None
-                if t and b and b["map_final"]["absolute_pixel_error"] > 0:
-                    v = (
-                        t["map_final"]["absolute_pixel_error"]
-                        / b["map_final"]["absolute_pixel_error"]
-                    )
+                v = _ratio(t, b, "absolute_pixel_error")
                 add(f"map error {team} / {top}", w, mode, v, lim)
+                # The same against the whole reachable world: cells no robot saw count for
+                # both methods alike, pulling the ratio towards 1.
+                v = _ratio(t, b, "world_absolute_pixel_error")
+                if v is not None:
+                    add(f"map error, whole world, {team} / {top}", w, mode, v, lim)
             ct = results["cpu"].get(f"{w}-{mode}-{team}")
             cb = results["cpu"].get(f"{w}-{mode}-{top}")
             v = None
@@ -664,8 +1009,11 @@ def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
             add(f"process-scan CPU {team} / {top}", w, mode, v, 0.1)
             lo = _find(rows, label=team, world=w, mode=mode, lidar_hz=hzlo)
             v = None
-            if hzlo != hz5 and t and lo and t["map_final"]["absolute_pixel_error"] > 0:
-                v = lo["map_final"]["absolute_pixel_error"] / t["map_final"]["absolute_pixel_error"]
+            if hzlo != hz5 and t and lo:
+                # Against the agents' rule replayed at 5 Hz: the throttled map is built by
+                # that rule, so both sides differ only in the scans.
+                ref = t.get("replay_agent_rule", t["map_final"])["absolute_pixel_error"]
+                v = lo["map_final"]["absolute_pixel_error"] / ref if ref > 0 else None
             add(f"map error {team} {hzlo:g} Hz / {hz5:g} Hz", w, mode, v, 1.5)
             v = None
             if t and "ratio" in t.get("crlb", {}):
@@ -699,7 +1047,8 @@ def _maps_figure(
 
     if not panels:
         return None
-    images = [(name, grid.render(truth=truth)) for name, grid in panels]
+    view = _crop_truth(truth, [g for _, g in panels])
+    images = [(name, grid.render(truth=view)) for name, grid in panels]
     h, w = images[0][1].shape[:2]
     wide = w > 3 * h  # the corridor: stack the maps vertically
     n = len(images)
@@ -716,6 +1065,30 @@ def _maps_figure(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _crop_truth(
+    truth: TruthGrid, grids: Sequence[OccupancyGrid], margin_m: float = 1.0
+) -> TruthGrid:
+    """``truth`` cut to the maps' extent plus ``margin_m`` (a 150 m corridor of which the team
+    mapped 40 m is drawn as those 40 m)."""
+    res = truth.resolution_m
+    boxes = [b for g in grids if (b := g.bounds_cells(crop=True)) is not None]
+    if not boxes:
+        return truth
+    h, w = truth.occupied.shape
+    c_off = round(truth.origin_xy[0] / res)
+    r_off = round(truth.origin_xy[1] / res)
+    pad = math.ceil(margin_m / res)
+    c0 = max(0, min(b[0] for b in boxes) - c_off - pad)
+    r0 = max(0, min(b[1] for b in boxes) - r_off - pad)
+    c1 = min(w, max(b[2] for b in boxes) - c_off + pad)
+    r1 = min(h, max(b[3] for b in boxes) - r_off + pad)
+    if c1 <= c0 or r1 <= r0:
+        return truth
+    free = truth.free if truth.free is not None else ~truth.occupied
+    origin = (truth.origin_xy[0] + c0 * res, truth.origin_xy[1] + r0 * res)
+    return TruthGrid(truth.occupied[r0:r1, c0:c1], res, origin, free=free[r0:r1, c0:c1])
 
 
 def _curves_figure(
@@ -773,7 +1146,7 @@ def write_figures(
             out.setdefault(section, []).append(p)
 
     for w in st["worlds"]:
-        truth = _truth(worlds[w])
+        truth = world_truth(worlds[w])
         for mode in st["modes"]:
             tag = f"{w}_{mode}"
             at5 = [m for m in methods if (m.world, m.mode, m.lidar_hz) == (w, mode, hz5)]
@@ -859,6 +1232,11 @@ def write_figures(
                         [
                             (f"{ref} RMSE", c["t_s"], c["rmse_m"]),
                             ("Cramér–Rao bound (true positions)", c["t_s"], c["bound_m"]),
+                            (
+                                "bound with the anchors' own errors",
+                                c["t_s"],
+                                c.get("bound_with_anchor_errors_m", c["bound_m"]),
+                            ),
                         ],
                         "position RMSE (m)",
                         f"{w}, {mode}: RMSE vs CRLB, ≥ 3 anchors in LOS ({CRLB_BIN_S:g} s bins)",
@@ -893,7 +1271,10 @@ def write_report(
     """Write the figures and RESULTS.md (every number from ``results``); returns its path."""
     figs = write_figures(out_dir, results, methods, worlds)
     st = results["settings"]
+    slam_st = results.get("slam_settings", {})
     rows = results["methods"]
+    hz5 = max(st["lidar_rates_hz"])
+    lo_txt = ", ".join(f"{h:g}" for h in sorted(st["lidar_rates_hz"]) if h != hz5) or "–"
     md: list[str] = ["# teamd evaluation results", ""]
     md += [
         "Generated by `teamd.eval.harness` — do not edit by hand. Command:",
@@ -908,9 +1289,28 @@ def write_report(
         f"{', '.join(f'{h:g}' for h in st['lidar_rates_hz'])} Hz; modes {', '.join(st['modes'])}; "
         f"SLAM: MRPT rbpf-slam, PF_algorithm {st['slam_pf_algorithm']}, "
         f"{', '.join(str(p) for p in st['slam_particles'])} particles, on the "
-        f"`{REFERENCE_ESTIMATOR}` runs' sensor logs. Total wall time "
+        f"`{REFERENCE_ESTIMATOR}` runs' sensor logs, filter and map update every "
+        f"{slam_st.get('localize_lin_m', '?')} m / {slam_st.get('localize_ang_deg', '?')}° of "
+        f"odometry. {st['jobs']} jobs at a time. Total wall time "
         f"{results['wall_s']['total']:.0f} s. The machine is shared with other jobs: CPU "
         "figures are noisy.",
+        "",
+        "How to read the tables:",
+        "",
+        f"- **{lo_txt} Hz rows: the {hz5:g} Hz mission's scans throttled offline, same poses.** "
+        f"Missions run only at {hz5:g} Hz; the LiDAR feeds no estimator, only the map (and the "
+        "drive's obstacle check, which the paper's throttle experiment also left at full rate). "
+        "TEAM's throttled map is each scan a LiDAR at that rate would have delivered (the first "
+        "one at or after each multiple of its period), integrated at the agent's pose at that "
+        "time by the agent's own rule, merged by summing log-odds like the sink; RBPF runs on "
+        "the throttled log. Localization of TEAM is the same mission's.",
+        "- **Truth.** The simulated worlds store walls as solid areas; the truth image is the "
+        "reachable free space plus the wall faces next to it (one cell deep); rock interiors "
+        "and unreachable space are truth-unknown. *Map error* (the targets) is the paper's "
+        "absolute pixel error against that truth **within the region the team's LiDARs "
+        "covered from the true poses** (the same cells for every method on the same logs); "
+        "*whole world* counts every reachable cell, so cells no robot ever saw add the same "
+        "error to every method.",
         "",
     ]
     for reason in results["skipped"]:
@@ -942,20 +1342,46 @@ def write_report(
     ]
     md += _table(
         ["world", "mode", "LiDAR Hz", "method", "absolute pixel error", "normalised",
-         "coverage", "known-cell error", "explored m²"],
+         "coverage", "known-cell error", "explored m²", "whole world: abs. error",
+         "whole world: coverage"],
         [
             (r["world"], r["mode"], r["lidar_hz"], r["label"],
              int(r["map_final"]["absolute_pixel_error"]), r["map_final"]["normalised"],
              r["map_final"]["coverage"], r["map_final"]["known_error"],
-             r["map_final"]["explored_area_m2"])
+             r["map_final"]["explored_area_m2"],
+             int(r["map_final"].get("world_absolute_pixel_error", -1)),
+             r["map_final"].get("world_coverage"))
             for r in rows
         ],
     )  # fmt: skip
+    checks = [
+        (r["world"], r["mode"], r["label"], int(r["replay_agent_rule"]["integrated"]),
+         int(r["replay_agent_rule"]["absolute_pixel_error"]),
+         int(r["map_final"]["absolute_pixel_error"]),
+         r["replay_agent_rule"]["cells_differing_from_sink"])
+        for r in rows
+        if "replay_agent_rule" in r
+    ]  # fmt: skip
     md += [
         "",
         "Absolute pixel error: truth cells whose class (unknown/free/occupied) differs in the "
-        "merged map (the paper's metric; unexplored cells count as errors). TEAM: the sink's "
-        "merged map; RBPF: the robots' final rbpf-slam grids, probability → log-odds, summed.",
+        "merged map (the paper's metric; unexplored cells count as errors); normalised = "
+        "divided by the truth cells; coverage = share of truth-known cells the map classifies; "
+        "known-cell error = share of the map's classified cells that are wrong (independent of "
+        "coverage). TEAM: the sink's merged map (throttled rows: the offline replay); RBPF: the "
+        "robots' final rbpf-slam grids, probability → log-odds, summed. Both maps are "
+        "classified alike (free below p = 0.35, occupied above 0.65).",
+        "",
+        "Check of the offline replay (the agents' rule at the agents' poses, the basis of the "
+        f"throttled rows) against the sink's map of the same {hz5:g} Hz mission:",
+        "",
+    ]
+    md += _table(
+        ["world", "mode", "method", "scans integrated", "replay abs. error",
+         "sink map abs. error", "cells differing"],
+        checks,
+    )  # fmt: skip
+    md += [
         "",
         "## CPU time per scan (ms; the paper's Table I)",
         "",
@@ -986,17 +1412,23 @@ def write_report(
         if c and "ratio" in c:
             crlb_rows.append((r["world"], r["mode"], r["lidar_hz"], r["label"], c["rmse_m"],
                               c["bound_rms_m"], c["ratio"], c["bins_within_1_5"],
-                              c["valid_fraction"]))  # fmt: skip
+                              c["valid_fraction"], c.get("bound_with_anchor_errors_rms_m"),
+                              c.get("ratio_with_anchor_errors")))  # fmt: skip
     md += _table(
         ["world", "mode", "LiDAR Hz", "method", "RMSE m", "bound m", "ratio",
-         "60 s bins ≤ 1.5×", "time with ≥ 3 LOS anchors"],
+         "60 s bins ≤ 1.5×", "time with ≥ 3 LOS anchors", "bound with anchor errors m",
+         "ratio to it"],
         crlb_rows,
     )  # fmt: skip
     md += [
         "",
         f"Bound: √tr((HᵀR⁻¹H)⁻¹) from the true positions of the robots in line of sight, σ = "
-        f"{UWB_SIGMA_M:g} m / √{UWB_SAMPLES} per averaged range (baselines.md §6.2); it ignores "
-        "the anchors' own position errors, which TEAM's moving anchors carry.",
+        f"{UWB_SIGMA_M:g} m / √{UWB_SAMPLES} per averaged range (baselines.md §6.2), the "
+        "target's definition. It assumes the anchors' positions exact; TEAM's anchors are "
+        "robots placed by their own earlier fixes. *Bound with anchor errors*: the same with "
+        "each anchor's actual position error e (from the truth) added as range noise, "
+        "σ² + e²/2 (an isotropic error projected on the line of sight): what a fix from those "
+        "anchors could reach.",
         "",
         "## Agents' scan handling (TEAM runs)",
         "",
@@ -1032,8 +1464,16 @@ def write_report(
         md += [f"### {title}", ""]
         md += [f"![{p.stem}](figures/{p.name})" for p in paths]
         md += [""]
-    md += ["## Wall time (s)", ""]
-    md += _table(["step", "s"], [(k, v) for k, v in results["wall_s"].items()])
+    md += ["## Where the time goes (s)", ""]
+    busy = results.get("cpu_s", {})
+    md += _table(
+        ["job", "wall", "CPU"], [(k, v, busy.get(k)) for k, v in results["wall_s"].items()]
+    )
+    md += [
+        "",
+        f"Jobs run {st['jobs']} at a time. Mission CPU: the mission's process (agents, sink, "
+        "simulator, Zenoh threads); RBPF CPU: the sum of rbpf-slam's own per-step times.",
+    ]
     md += [""]
     path = out_dir / "RESULTS.md"
     path.write_text("\n".join(md))

@@ -19,10 +19,12 @@ import numpy.typing as npt
 
 from teamd.errors import GeometryError
 from teamd.grid import (
+    UNKNOWN,
     GridConfig,
     MapError,
     OccupancyGrid,
     TruthGrid,
+    classify_log_odds,
     compare_maps,
     merge,
     probability_to_log_odds,
@@ -34,19 +36,26 @@ __all__ = [
     "MapSample",
     "ScanReplay",
     "binned",
+    "classes_on_truth",
     "compose_se2",
     "crlb_rmse_m",
     "crlb_series",
     "error_stats",
     "grid_from_probability_image",
     "interp_poses",
+    "moving_at",
+    "observed_region",
     "position_errors",
+    "restrict_truth",
     "rmse",
+    "throttle_indices",
+    "visible_truth",
     "wrap_angle",
 ]
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.intp]
 
 
 def wrap_angle(a: npt.ArrayLike) -> FloatArray:
@@ -192,9 +201,12 @@ def _reduce(v: FloatArray, how: str) -> float:
 # --- Cramér–Rao bound ------------------------------------------------------------------------
 
 
-def crlb_rmse_m(anchors_xy: npt.ArrayLike, position_xy: npt.ArrayLike, sigma_m: float) -> float:
+def crlb_rmse_m(
+    anchors_xy: npt.ArrayLike, position_xy: npt.ArrayLike, sigma_m: float | npt.ArrayLike
+) -> float:
     """Lower bound on the position RMSE, √tr((HᵀR⁻¹H)⁻¹) m (baselines.md §6.2), for ranges of
-    standard deviation ``sigma_m`` from ``anchors_xy`` (k, 2) to ``position_xy`` (2,).
+    standard deviation ``sigma_m`` (scalar or (k,)) from ``anchors_xy`` (k, 2) to
+    ``position_xy`` (2,).
 
     ``inf`` when the geometry gives no 2-D fix (fewer than 2 anchors, collinear, or the
     position on an anchor): the bound is then unbounded, not unknown.
@@ -212,14 +224,15 @@ def crlb_series(
     position_xy: npt.ArrayLike,
     others_xy: npt.ArrayLike,
     visible: npt.ArrayLike,
-    sigma_m: float,
+    sigma_m: float | npt.ArrayLike,
     min_anchors: int = 3,
 ) -> tuple[FloatArray, BoolArray]:
     """The bound along a run: ``(bound_m (n,), valid (n,))``.
 
     ``position_xy`` (n, 2) is the robot's true position at n instants, ``others_xy`` (n, k, 2)
     the other robots' true positions (the anchors), ``visible`` (n, k) which of them it could
-    range to (line of sight). ``valid`` marks instants with at least ``min_anchors`` visible
+    range to (line of sight), ``sigma_m`` the range standard deviation, one value or one per
+    instant and anchor (n, k). ``valid`` marks instants with at least ``min_anchors`` visible
     anchors and a finite bound; elsewhere the bound is ``inf``.
     """
     P = np.asarray(position_xy, dtype=np.float64)
@@ -231,14 +244,25 @@ def crlb_series(
         )
     if V.shape != anchors.shape[:2]:
         raise GeometryError(f"visible must be (n, k) = {anchors.shape[:2]}, got {V.shape}")
-    if not (math.isfinite(sigma_m) and sigma_m > 0):
-        raise GeometryError(f"sigma_m must be > 0, got {sigma_m}")
-    n = P.shape[0]
-    bound = np.full(n, math.inf)
-    for i in range(n):
-        sel = V[i]
-        if int(sel.sum()) >= min_anchors:
-            bound[i] = crlb_rmse_m(anchors[i, sel], P[i], sigma_m)
+    S = np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), V.shape)
+    if not (np.isfinite(S).all() and (S > 0).all()):
+        raise GeometryError("sigma_m must be finite and > 0")
+    # Closed form of crlb_rmse_m for all instants at once: F = Σ w u uᵀ (2 × 2, w = 1/σ² for
+    # visible anchors), tr(F⁻¹) = tr(F) / det(F); singular as in teamd.localize.crlb.
+    d = P[:, None, :] - anchors
+    dist = np.hypot(d[..., 0], d[..., 1])
+    use = V & (dist > 0)
+    u = d / np.where(use, dist, 1.0)[..., None]
+    w = np.where(use, 1.0 / (S * S), 0.0)
+    a = np.sum(w * u[..., 0] ** 2, axis=1)
+    b = np.sum(w * u[..., 0] * u[..., 1], axis=1)
+    c = np.sum(w * u[..., 1] ** 2, axis=1)
+    tr, det = a + c, a * c - b * b
+    half_gap = np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+    mu_lo, mu_hi = 0.5 * tr - half_gap, 0.5 * tr + half_gap
+    ok = (V.sum(axis=1) >= min_anchors) & (use.sum(axis=1) >= 2) & (mu_lo > 1e-12 * mu_hi)
+    bound = np.full(P.shape[0], math.inf)
+    bound[ok] = np.sqrt(tr[ok] / det[ok])
     return bound, np.isfinite(bound)
 
 
@@ -303,6 +327,125 @@ def grid_from_probability_image(
     return OccupancyGrid.from_dense(dense, (ci0 * res, cj0 * res), cfg)
 
 
+def visible_truth(
+    occupied: npt.ArrayLike,
+    resolution_m: float,
+    origin_xy: tuple[float, float],
+    seeds_xy: npt.ArrayLike,
+    *,
+    wall_cells: int = 1,
+) -> TruthGrid:
+    """The truth image a mapper can be held to, from a world's occupancy (H, W) (row 0 =
+    lowest y; ``origin_xy`` its lower-left corner).
+
+    Free: the free cells 4-connected to one of ``seeds_xy`` (k, 2) m (the robots' starts).
+    Occupied: wall cells within ``wall_cells`` cells (8-neighbourhood) of that free space, the
+    wall faces a LiDAR can return from. Everything else, solid rock, unreachable pockets, the
+    world's margin, is truth-unknown: a simulated world stores walls as solid areas, and
+    counting their interiors as "occupied" would add the same huge error to every method.
+    """
+    from scipy import ndimage  # map evaluation only
+
+    occ = np.asarray(occupied, dtype=np.bool_)
+    if occ.ndim != 2 or occ.size == 0:
+        raise GeometryError(f"occupied must be a non-empty (H, W) array, got {occ.shape}")
+    if wall_cells < 1:
+        raise GeometryError(f"wall_cells must be >= 1, got {wall_cells}")
+    seeds = np.asarray(seeds_xy, dtype=np.float64).reshape(-1, 2)
+    if seeds.shape[0] == 0 or not np.isfinite(seeds).all():
+        raise GeometryError("visible_truth needs at least one finite seed position")
+    h, w = occ.shape
+    col = np.floor((seeds[:, 0] - origin_xy[0]) / resolution_m).astype(np.int64)
+    row = np.floor((seeds[:, 1] - origin_xy[1]) / resolution_m).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    if not inside.all():
+        raise GeometryError(f"seed positions outside the world: {seeds[~inside].tolist()}")
+    labels, _ = ndimage.label(~occ)
+    keep = np.unique(labels[row, col])
+    keep = keep[keep > 0]
+    if keep.size == 0:
+        raise GeometryError("every seed position lies in a wall")
+    free = np.isin(labels, keep)
+    band = ndimage.binary_dilation(free, structure=np.ones((3, 3), bool), iterations=wall_cells)
+    return TruthGrid(band & occ, resolution_m, origin_xy, free=free)
+
+
+def restrict_truth(truth: TruthGrid, region: npt.ArrayLike) -> TruthGrid:
+    """``truth`` with every cell outside ``region`` (H, W) bool made truth-unknown."""
+    m = np.asarray(region, dtype=np.bool_)
+    if m.shape != truth.occupied.shape:
+        raise GeometryError(f"region {m.shape} differs from the truth {truth.occupied.shape}")
+    free = ~truth.occupied if truth.free is None else truth.free
+    return TruthGrid(truth.occupied & m, truth.resolution_m, truth.origin_xy, free=free & m)
+
+
+def classes_on_truth(truth: TruthGrid, grid: OccupancyGrid) -> npt.NDArray[np.int8]:
+    """``grid``'s class (-1 unknown, 0 free, 100 occupied) at every truth cell centre (H, W),
+    the cells :func:`teamd.grid.compare_maps` scores."""
+    res = grid.config.resolution_m
+    cx, cy = truth.cell_centres()
+    ec = np.floor(cx / res).astype(np.int64)
+    er = np.floor(cy / res).astype(np.int64)
+    window = grid.window(int(ec.min()), int(er.min()), int(ec.max()) + 1, int(er.max()) + 1)
+    return classify_log_odds(window[np.ix_(er - er.min(), ec - ec.min())], grid.config)
+
+
+def observed_region(truth: TruthGrid, grid: OccupancyGrid, *, margin_cells: int = 1) -> BoolArray:
+    """Truth cells (H, W) that ``grid`` classifies free or occupied, grown by ``margin_cells``.
+
+    With ``grid`` built from a run's scans at the **true** poses this is the part of the
+    environment the team's LiDARs covered: the truth image of what the robots could have
+    mapped, the same for every method run on those scans.
+    """
+    from scipy import ndimage
+
+    known = classes_on_truth(truth, grid) != UNKNOWN
+    if margin_cells > 0:
+        known = ndimage.binary_dilation(
+            known, structure=np.ones((3, 3), bool), iterations=margin_cells
+        )
+    return np.asarray(known, dtype=np.bool_)
+
+
+def throttle_indices(t_s: npt.ArrayLike, rate_hz: float) -> IntArray:
+    """Indices of the scans (times ``t_s`` (s,), increasing) that a LiDAR at ``rate_hz`` would
+    have delivered: the first scan at or after each multiple ``k / rate_hz``, k ≥ 1.
+
+    The simulator's LiDAR completes its first revolution one period in, so throttling its
+    5 Hz scans to 0.1 Hz keeps the scans at 10 s, 20 s, ... (the times a 0.1 Hz LiDAR scans).
+    """
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise GeometryError(f"rate_hz must be > 0, got {rate_hz}")
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    if t.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    if not np.isfinite(t).all() or np.any(np.diff(t) < 0):
+        raise GeometryError("scan times must be finite and non-decreasing")
+    # 1e-6 of a period absorbs the float error of times built as t0 + k·dt.
+    slot = np.floor(t * rate_hz + 1e-6).astype(np.int64)
+    first = np.r_[True, slot[1:] != slot[:-1]]
+    return np.flatnonzero(first & (slot >= 1)).astype(np.intp)
+
+
+def moving_at(
+    t_query_s: npt.ArrayLike,
+    odom_t_s: npt.ArrayLike,
+    odom_twist: npt.ArrayLike,
+    *,
+    eps: float = 1e-3,
+) -> BoolArray:
+    """Whether the robot was driving at ``t_query_s`` (m,): the odometry record (k,) at or
+    just before each time has a speed ``|v| > eps`` m/s or turn rate ``|w| > eps`` rad/s
+    (``odom_twist`` (k, 2))."""
+    t = np.asarray(odom_t_s, dtype=np.float64).reshape(-1)
+    tw = np.asarray(odom_twist, dtype=np.float64)
+    q = np.asarray(t_query_s, dtype=np.float64).reshape(-1)
+    if tw.shape != (t.shape[0], 2) or t.shape[0] == 0:
+        raise GeometryError(f"odometry twist must be (k, 2) with k ≥ 1, got {tw.shape}")
+    i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, t.shape[0] - 1)
+    return np.asarray((np.abs(tw[i, 0]) > eps) | (np.abs(tw[i, 1]) > eps))
+
+
 @dataclass(frozen=True, slots=True)
 class MapSample:
     """One point of a map-error curve."""
@@ -324,6 +467,10 @@ class ScanReplay:
     robot has moved ``min_move_m`` or turned ``min_turn_rad`` since its last integrated scan
     (the agent's static-scan rule, here also thinning moving scans so that replays stay cheap;
     the same for every method, so curves stay comparable).
+
+    :meth:`agent_rule` is the rule of ``Agent._lidar`` instead: every scan taken while driving,
+    a standing robot's only after 5 cm / 0.05 rad; with it a replay at the agent's poses
+    rebuilds what the agents integrated.
     """
 
     def __init__(
@@ -336,6 +483,7 @@ class ScanReplay:
         config: GridConfig | None = None,
         min_move_m: float = 0.1,
         min_turn_rad: float = 0.1,
+        always_when_moving: bool = False,
     ) -> None:
         self.truth = truth
         self.angles_rad = np.asarray(angles_rad, dtype=np.float64)
@@ -344,6 +492,7 @@ class ScanReplay:
         self.config = config or GridConfig(resolution_m=truth.resolution_m)
         self.min_move_m = min_move_m
         self.min_turn_rad = min_turn_rad
+        self.always_when_moving = always_when_moving
         self.grids: dict[int, OccupancyGrid] = {}
         self._last: dict[int, tuple[float, float, float]] = {}
         self.integrated = 0
@@ -351,15 +500,39 @@ class ScanReplay:
         self.rejected = 0
         self.integrate_s: list[float] = []
 
-    def add(self, robot: int, pose: Sequence[float], ranges_m: npt.ArrayLike) -> bool:
-        """Integrate one scan if the robot moved enough; True if it was integrated. A pose with
-        a non-finite value is rejected and counted."""
+    @classmethod
+    def agent_rule(
+        cls,
+        truth: TruthGrid,
+        angles_rad: npt.ArrayLike,
+        max_range_m: float,
+        min_range_m: float = 0.0,
+        *,
+        config: GridConfig | None = None,
+    ) -> ScanReplay:
+        """A replay with the agent's own integration rule (``Agent._redundant``)."""
+        return cls(
+            truth,
+            angles_rad,
+            max_range_m,
+            min_range_m,
+            config=config,
+            min_move_m=0.05,
+            min_turn_rad=0.05,
+            always_when_moving=True,
+        )
+
+    def add(
+        self, robot: int, pose: Sequence[float], ranges_m: npt.ArrayLike, moving: bool = False
+    ) -> bool:
+        """Integrate one scan if the robot moved enough (or, under the agent's rule, is
+        driving); True if it was integrated. A non-finite pose is rejected and counted."""
         x, y, th = (float(v) for v in pose)
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             self.rejected += 1
             return False
         last = self._last.get(robot)
-        if last is not None:
+        if last is not None and not (moving and self.always_when_moving):
             turn = abs(math.atan2(math.sin(th - last[2]), math.cos(th - last[2])))
             if math.hypot(x - last[0], y - last[1]) < self.min_move_m and turn < self.min_turn_rad:
                 self.skipped += 1
@@ -391,15 +564,18 @@ class ScanReplay:
         poses: npt.ArrayLike,
         ranges_m: npt.ArrayLike,
         checkpoints_s: npt.ArrayLike,
+        moving: npt.ArrayLike | None = None,
     ) -> list[MapSample]:
         """Replay scans (s,) at ``t_s`` by ``robots`` at ``poses`` (s, 3) with ``ranges_m``
-        (s, n) in time order; returns one :class:`MapSample` per checkpoint."""
+        (s, n) in time order, ``moving`` (s,) saying which were taken while driving (default
+        none); returns one :class:`MapSample` per checkpoint."""
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         who = np.asarray(robots).reshape(-1)
         P = _poses(poses, "scan poses")
         R = np.asarray(ranges_m)
-        if not (t.shape[0] == who.shape[0] == P.shape[0] == R.shape[0]):
-            raise GeometryError("replay: times, robots, poses and scans differ in length")
+        mv = np.zeros(t.shape[0], np.bool_) if moving is None else np.asarray(moving, np.bool_)
+        if not (t.shape[0] == who.shape[0] == P.shape[0] == R.shape[0] == mv.shape[0]):
+            raise GeometryError("replay: times, robots, poses, scans and flags differ in length")
         order = np.argsort(t, kind="stable")
         cps = np.sort(np.asarray(checkpoints_s, dtype=np.float64).reshape(-1))
         out: list[MapSample] = []
@@ -407,7 +583,7 @@ class ScanReplay:
         for cp in cps:
             while k < order.shape[0] and t[order[k]] <= cp:
                 j = int(order[k])
-                self.add(int(who[j]), P[j], R[j])
+                self.add(int(who[j]), P[j], R[j], bool(mv[j]))
                 k += 1
             out.append(self.sample(float(cp)))
         return out

@@ -85,9 +85,12 @@ class SlamSettings(BaseModel):
     Defaults: ``PF_algorithm = 2`` (pfOptimalProposal, the scan-matching approximation of the
     optimal proposal on the grid map: Grisetti's method), fixed sample size, multinomial
     resampling at ESS < 0.5·N; a 0.05 m grid like teamd's; the likelihood-field sensor model of
-    the shipped ``gridmapping_optimal_sampling.ini`` with its range cut to the LiDAR's 3.5 m;
-    the PF runs every 0.2 m / 10° and inserts a scan every 0.5 m / 25° (the shipped
-    ICP-based config's PF step, the intel config's insertion step).
+    the shipped ``gridmapping_optimal_sampling.ini`` with its range cut to the LiDAR's 3.5 m.
+    Scans are processed the way GMapping does, only after the robot moved: the PF runs and a
+    scan is inserted every 0.5 m or 25° of odometry (``localizeLinDistance`` /
+    ``insertionLinDistance``, as in the shipped ``gridmapping_intel.ini``; GMapping's common
+    ``linearUpdate 0.5`` / ``angularUpdate 0.436``). A standing robot's scans, 3/4 of a TDMA
+    mission, cost rbpf-slam a few µs each and change nothing.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -97,8 +100,8 @@ class SlamSettings(BaseModel):
     resampling: Literal[0, 1, 2, 3] = 0
     ess_threshold: float = Field(0.5, gt=0, le=1)
     resolution_m: float = Field(0.05, gt=0)
-    localize_lin_m: float = Field(0.2, ge=0)
-    localize_ang_deg: float = Field(10.0, ge=0)
+    localize_lin_m: float = Field(0.5, ge=0)
+    localize_ang_deg: float = Field(25.0, ge=0)
     insert_lin_m: float = Field(0.5, ge=0)
     insert_ang_deg: float = Field(25.0, ge=0)
     max_range_m: float = Field(3.5, gt=0)

@@ -30,11 +30,20 @@ import numpy as np
 import numpy.typing as npt
 
 from teamd.errors import ConfigError
-from teamd.localize import Localizer, PoseEstimate, average_ranges, select_anchors
+from teamd.localize import (
+    Localizer,
+    PoseEstimate,
+    anchor_at_instant,
+    average_ranges,
+    burst_sigma,
+    odom_displacement,
+    select_anchors,
+)
 from teamd.sim.devices import uwb_sample
 from teamd.sim.simulation import SimParams, Simulation
 from teamd.sim.world import RobotStart, Scenario, World, load_world
 from teamd.smoother import SmootherSettings, Stop, TeamSmoother
+from teamd.teamfilter import TeamFilter, TeamMember
 
 __all__ = [
     "HopRecord",
@@ -48,7 +57,6 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 
-_MIN_SIGMA_M = 0.02  # the agent's floor on a burst's spread (teamd.agent._apply_ranges)
 _CHI2_2_95 = 5.991  # χ²(2) 95 % quantile: a single 2-D NEES sample's bound
 
 
@@ -86,6 +94,12 @@ class LeapfrogConfig:
     checkpoint_m: float = 10.0
     physics_dt_s: float = 0.1
     hop_timeout_s: float = 120.0
+    # all robots stand still first, as after power-up, so each measures its own gyro bias
+    warmup_s: float = 10.0
+    # estimator "team": fuse the rounds taken while driving too (measured worse: see README)
+    team_moving_rounds: bool = False
+    # the estimators' per-sample UWB sigma (AgentConfig.uwb_sigma_m), floor of a burst's spread
+    range_sigma_m: float = 0.1
     world_seed: int = 0
     params: SimParams = field(default_factory=drift_params)
     localizer_kwargs: tuple[tuple[str, object], ...] = ()
@@ -318,10 +332,22 @@ class _Harness:
             return Localizer(pose, estimator=cfg.estimator, **kwargs)  # type: ignore[arg-type]
 
         mk = make if make is not None else default_make
-        self.loc = {r.robot_id: mk(r.robot_id, (r.x_m, r.y_m, r.theta_rad)) for r in starts}
-        for rid in self.ids:
-            self.loc[rid].predict(self._odom(rid), 0.0)
-            self.loc[rid].mark_stop()
+        self.team: TeamFilter | None = None
+        self.loc: dict[int, Localizer | TeamMember]
+        if cfg.estimator == "team":
+            probe = mk(starts[0].robot_id, (starts[0].x_m, starts[0].y_m, starts[0].theta_rad))
+            self.team = TeamFilter(
+                {r.robot_id: (r.x_m, r.y_m, r.theta_rad) for r in starts},
+                {r.robot_id: np.asarray(probe.pose.covariance) for r in starts},
+                probe.odom_noise,
+            )
+            self.loc = {r.robot_id: TeamMember(self.team, r.robot_id) for r in starts}
+        else:
+            self.loc = {r.robot_id: mk(r.robot_id, (r.x_m, r.y_m, r.theta_rad)) for r in starts}
+        for loc in self.loc.values():
+            loc.predict(self._odom(self._id_of(loc)), 0.0)
+            if isinstance(loc, Localizer):
+                loc.mark_stop()
         self.observer = observer
         self.uwb_period_s = 1.0 / params.uwb_rate_hz
         # UWB exchanges per physics step (the radio's 20 Hz against a coarser physics step)
@@ -334,6 +360,9 @@ class _Harness:
         self.result = LeapfrogResult(cfg)
 
     # -- plumbing ---------------------------------------------------------------------------
+    def _id_of(self, loc: Localizer | TeamMember) -> int:
+        return next(rid for rid, v in self.loc.items() if v is loc)
+
     def _odom(self, rid: int) -> tuple[float, float, float]:
         o = self.sim.odometry(rid)
         return (o.x_m, o.y_m, o.theta_rad)
@@ -425,51 +454,52 @@ class _Harness:
         chosen = [others[int(i)] for i in select_anchors(me.pose.xy, cand, k=kk)]
         obs: list[tuple[int, float, float, int, float, float]] = []
         for peer in chosen:
-            t_start = self.sim.t_s
             raw: list[float] = []
+            t_sum = 0.0
             while len(raw) < self.cfg.samples:
                 self._tick()
-                raw += self._uwb(k, peer, min(self.per_step, self.cfg.samples - len(raw)))
+                got = self._uwb(k, peer, min(self.per_step, self.cfg.samples - len(raw)))
+                raw += got
+                t_sum += len(got) * self.sim.t_s
             self._standing_predict()
             if not raw:
                 continue
             mean, spread = average_ranges(np.asarray(raw))
-            stamp = self.sim.t_s
-            obs.append((peer, mean, spread, len(raw), 0.5 * (t_start + stamp), stamp))
+            # the mean range is the range at the samples' mean time (the robot moves ~linearly)
+            obs.append((peer, mean, spread, len(raw), t_sum / len(raw), self.sim.t_s))
         if not obs:
             return None
         stamp = max(o[5] for o in obs)
         pose = me.pose
-        A = np.array([self.loc[o[0]].pose.xy for o in obs])
+        A = np.array([self._anchor_at(self.loc[o[0]].pose, o[4], stamp, pose) for o in obs])
         Ca = np.array([np.asarray(self.loc[o[0]].pose.covariance)[:2, :2] for o in obs])
-        ranges = np.array(
-            [self._compensated(o[1], o[4], stamp, A[i], pose) for i, o in enumerate(obs)]
-        )
-        sig = np.array([max(o[2], _MIN_SIGMA_M) / math.sqrt(max(o[3], 1)) for o in obs])
+        ranges = np.array([o[1] for o in obs])
+        sig = np.array([burst_sigma(o[2], o[3], self.cfg.range_sigma_m) for o in obs])
         c0 = time.process_time()
-        me.update_ranges(A, ranges, sig, stamp, anchor_cov=Ca, moving=moving)
+        if isinstance(me, TeamMember):
+            if moving and not self.cfg.team_moving_rounds:
+                return [RangeStop(o[0], o[1], o[2], o[3]) for o in obs], A, Ca
+            offsets = A - np.array([self.loc[o[0]].pose.xy for o in obs])
+            me.update_peers([o[0] for o in obs], ranges, sig, stamp, offsets)
+        else:
+            me.update_ranges(A, ranges, sig, stamp, anchor_cov=Ca, moving=moving)
         self.result.cpu_update_s += time.process_time() - c0
         self.result.updates += 1
         stops = [RangeStop(o[0], o[1], o[2], o[3]) for o in obs]
         return stops, A, Ca
 
-    def _compensated(
-        self, mean_m: float, t_mid: float, t_to: float, a_xy: FloatArray, pose: PoseEstimate
-    ) -> float:
+    def _anchor_at(
+        self, anchor: PoseEstimate, t_mid: float, t_to: float, pose: PoseEstimate
+    ) -> tuple[float, float]:
+        """Where the anchor must be for the range taken around ``t_mid`` to hold at ``t_to``
+        (the agent's ``_at_instant``); the paper's estimator takes the ranges as measured."""
+        a = (anchor.x_m, anchor.y_m)
         if self.cfg.estimator == "paper":
-            return mean_m
+            return a
         q0, q1 = self._odo_at(t_mid), self._odo_at(t_to)
         if q0 is None or q1 is None:
-            return mean_m
-        rot = pose.theta_rad - q1[2]
-        c, s = math.cos(rot), math.sin(rot)
-        ddx, ddy = q1[0] - q0[0], q1[1] - q0[1]
-        mx, my = c * ddx - s * ddy, s * ddx + c * ddy
-        dx, dy = pose.x_m - float(a_xy[0]), pose.y_m - float(a_xy[1])
-        d = math.hypot(dx, dy)
-        if d < 1e-6:
-            return mean_m
-        return max(0.0, mean_m + (dx * mx + dy * my) / d)
+            return a
+        return anchor_at_instant(a, odom_displacement(q0, q1, pose.theta_rad))
 
     # -- the leapfrog -----------------------------------------------------------------------
     def _s_true(self, rid: int) -> float:
@@ -498,13 +528,19 @@ class _Harness:
         for _ in range(3):  # stop completely before the stationary round
             self._tick()
         got = self._round(moving=False)
-        inc, inc_cov = self.loc[k].mark_stop()
-        if got is not None and self.observer is not None:
-            stops, A, Ca = got
-            rec = HopRecord(hop, k, self.sim.t_s, self._odom(k), tuple(stops), A, Ca, inc, inc_cov)
-            fixed = self.observer(rec, {rid: self.loc[rid].pose for rid in self.ids})
-            for rid, (pose, cov) in (fixed or {}).items():
-                self.loc[rid].reset(pose, cov, self.sim.t_s, "fix")
+        me = self.loc[k]
+        if isinstance(me, Localizer):
+            inc, inc_cov = me.mark_stop()
+            if got is not None and self.observer is not None:
+                stops, A, Ca = got
+                rec = HopRecord(
+                    hop, k, self.sim.t_s, self._odom(k), tuple(stops), A, Ca, inc, inc_cov
+                )
+                fixed = self.observer(rec, {rid: self.loc[rid].pose for rid in self.ids})
+                for rid, (pose, cov) in (fixed or {}).items():
+                    loc = self.loc[rid]
+                    if isinstance(loc, Localizer):
+                        loc.reset(pose, cov, self.sim.t_s, "fix")
         self.mover = None
         return ok
 
@@ -538,6 +574,9 @@ class _Harness:
         res.progress_m.append(0.0)
         res.errors_m.append(self._errors())
         res.worst_err_m.append(max(res.errors_m[-1]))
+        while self.sim.t_s < cfg.warmup_s - 1e-9:
+            self._tick()
+            self._standing_predict()
         while self.sim.t_s < cfg.duration_s:
             hop += 1
             if not self._hop(hop):
@@ -572,8 +611,11 @@ class SmootherObserver:
     """The team smoother in the loop: every stop goes into a :class:`TeamSmoother` (as the
     sink would get it from ``RangesMsg``), and every robot takes the smoothed newest pose."""
 
-    def __init__(self, settings: SmootherSettings | None = None) -> None:
+    def __init__(
+        self, settings: SmootherSettings | None = None, range_sigma_m: float = 0.1
+    ) -> None:
         self.smoother = TeamSmoother(settings)
+        self.range_sigma_m = range_sigma_m
         self._started = False
 
     def __call__(
@@ -587,8 +629,7 @@ class SmootherObserver:
                     sm.add(Stop(rid, 0, 0.0, (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)))
         me = poses[rec.robot]
         ranges = tuple(
-            (o.peer, o.mean_m, max(o.spread_m, _MIN_SIGMA_M) / math.sqrt(max(o.n, 1)))
-            for o in rec.ranges
+            (o.peer, o.mean_m, burst_sigma(o.spread_m, o.n, self.range_sigma_m)) for o in rec.ranges
         )
         sm.add(
             Stop(

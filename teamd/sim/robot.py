@@ -78,11 +78,12 @@ class SimParams(BaseModel):
     wheel_scale_error_sigma: _NonNeg = 0.0
     wheel_scale_error_per_robot: dict[int, float] = Field(default_factory=dict)
     gyro_bias_radps: float = 0.0
-    # Where odometry's heading comes from. "wheels": the wheel-speed difference (plus the gyro
-    # bias). "imu": the TurtleBot3 node's default (use_imu: true, hardware.md §3.6), the true
-    # turn plus the gyro bias and an angle random walk of gyro_noise_radps_rt_hz.
-    odom_heading: Literal["wheels", "imu"] = "wheels"
-    gyro_noise_radps_rt_hz: _NonNeg = 1e-4
+    # Where odometry's heading comes from. "imu": the TurtleBot3 node's default (use_imu: true,
+    # hardware.md §3.6), the true turn plus the gyro bias and an angle random walk of
+    # gyro_noise_radps_rt_hz (the MPU-9250's rate noise density, 0.01 °/s/√Hz). "wheels": the
+    # wheel-speed difference (plus the gyro bias), 1.6 °/√m at the default wheel noise.
+    odom_heading: Literal["wheels", "imu"] = "imu"
+    gyro_noise_radps_rt_hz: _NonNeg = 1.7e-4
     gyro_bias_sigma_radps: _NonNeg = 0.0
     gyro_bias_per_robot: dict[int, float] = Field(default_factory=dict)
     # LiDAR: LDS-01 (hardware.md §2.1); the paper throttles the rate to 0.1 Hz in one study.

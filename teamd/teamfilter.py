@@ -1,0 +1,352 @@
+"""The team filter: one EKF over every robot's state, handed from mover to mover.
+
+Pure numerics (numpy): nothing here touches asyncio, Zenoh or a device.
+
+Why a joint filter. Each robot's anchors are robots whose positions came from earlier fixes
+against other robots, and in the end partly from this one: the errors are correlated, and a
+per-robot filter that treats the anchors as independent (:class:`teamd.localize.Localizer`
+``ekf``) grows overconfident while the team's frame drifts (its NEES is 10²–10³ in the leapfrog
+benchmark). Tracking the cross-covariances is exact, and in TDMA it is cheap: only the mover's
+state changes during its window (the standing robots only measure their gyro bias), so the joint
+mean and covariance can travel with the turn. The mover runs the filter during its window and
+publishes it at the end (``teamd.wire.TeamStateMsg``); the next mover starts from it. Ranges
+then weigh every anchor by what the team really knows about it, the wheel/IMU motion is a prior
+with its own covariance, and the team's heading follows all the gyros together.
+
+State per robot (``STATE`` = 5): x_m, y_m, theta_rad, yaw-rate bias b (rad/s), wheel scale
+error k (odometry distance = (1 + k) × true distance); the motion model is the per-robot
+filter's (:func:`teamd.localize.motion_step`). Size: 5N states, (5N)² covariance: 4 robots
+400 floats, 16 robots 6,400 (51 kB as float64); one range round costs O(N²).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from teamd.errors import ConfigError, GeometryError
+from teamd.localize import OdomNoise, PoseEstimate, motion_step, wrap_angle
+
+__all__ = ["STATE", "TeamFilter"]
+
+FloatArray = npt.NDArray[np.float64]
+
+STATE = 5
+_ITERATIONS = 3
+
+
+@dataclass(frozen=True, slots=True)
+class RoundResult:
+    """What one range round did: ranges fused and gated (NIS above the gate)."""
+
+    used: int
+    gated: int
+
+
+class TeamFilter:
+    """Joint EKF over robots ``ids``; see the module docstring.
+
+    ``poses`` maps robot id to (x_m, y_m, theta_rad) and ``covs`` to its (3, 3) covariance
+    (uncorrelated at the start, as known initial poses are). ``noise`` is the motion model
+    shared by all robots; ``gate_chi2`` the per-range innovation gate (χ²(1) 99.9 %).
+    """
+
+    def __init__(
+        self,
+        poses: dict[int, tuple[float, float, float]],
+        covs: dict[int, npt.ArrayLike],
+        noise: OdomNoise | None = None,
+        gate_chi2: float = 10.83,
+    ) -> None:
+        if len(poses) < 1:
+            raise ConfigError("TeamFilter needs at least one robot")
+        if set(poses) != set(covs):
+            raise ConfigError("TeamFilter: poses and covs must name the same robots")
+        if not gate_chi2 > 0:
+            raise ConfigError(f"gate_chi2 must be > 0, got {gate_chi2}")
+        self.noise = noise if noise is not None else OdomNoise()
+        self.gate_chi2 = gate_chi2
+        self.ids: tuple[int, ...] = tuple(sorted(poses))
+        self._slot = {rid: i for i, rid in enumerate(self.ids)}
+        n = STATE * len(self.ids)
+        self.x = np.zeros(n)
+        self.P = np.zeros((n, n))
+        for rid in self.ids:
+            p = np.asarray(poses[rid], dtype=np.float64).reshape(-1)
+            c = np.asarray(covs[rid], dtype=np.float64)
+            if p.shape != (3,) or not np.isfinite(p).all():
+                raise ConfigError(f"robot {rid}: pose must be finite (x, y, theta)")
+            if c.shape != (3, 3) or not np.isfinite(c).all():
+                raise ConfigError(f"robot {rid}: covariance must be a finite (3, 3)")
+            i = self._base(rid)
+            self.x[i : i + 3] = p
+            self.P[i : i + 3, i : i + 3] = 0.5 * (c + c.T)
+            self.P[i + 3, i + 3] = self.noise.gyro_bias_sigma_radps**2
+            self.P[i + 4, i + 4] = self.noise.scale_sigma**2
+        self.counters = {"predictions": 0, "zupts": 0, "rounds": 0, "used": 0, "gated": 0}
+
+    # -- state ---------------------------------------------------------------------------------
+
+    def _base(self, rid: int) -> int:
+        try:
+            return STATE * self._slot[rid]
+        except KeyError:
+            raise GeometryError(f"robot {rid} is not in the team filter {self.ids}") from None
+
+    def __contains__(self, rid: object) -> bool:
+        return rid in self._slot
+
+    def pose(self, rid: int, stamp_s: float = 0.0, n_anchors: int = 0) -> PoseEstimate:
+        i = self._base(rid)
+        cov = self.P[i : i + 3, i : i + 3].copy()
+        cov.flags.writeable = False
+        x = self.x
+        return PoseEstimate(
+            float(x[i]), float(x[i + 1]), float(x[i + 2]), cov, "fix", stamp_s, n_anchors
+        )
+
+    def bias(self, rid: int) -> float:
+        return float(self.x[self._base(rid) + 3])
+
+    def scale(self, rid: int) -> float:
+        return float(self.x[self._base(rid) + 4])
+
+    def cross_cov(self, a: int, b: int) -> FloatArray:
+        """The (3, 3) covariance between robot a's and robot b's poses."""
+        i, j = self._base(a), self._base(b)
+        return self.P[i : i + 3, j : j + 3].copy()
+
+    # -- motion --------------------------------------------------------------------------------
+
+    def predict(self, rid: int, dxr: float, dyr: float, dth: float, dt: float) -> bool:
+        """One odometry increment of robot ``rid`` (in its previous odometry frame, over
+        ``dt``); a standing robot's increment is a zero-velocity measurement of its gyro bias
+        instead. Returns True for that case."""
+        i = self._base(rid)
+        n = self.noise
+        dist = math.hypot(dxr, dyr)
+        walk = n.bias_walk_radps**2 * dt
+        if dist < 1e-9 and dt > 0.0 and abs(dth) <= n.zupt_max_radps * dt:
+            self.P[i + 3, i + 3] += walk
+            r_var = max(n.gyro_noise_radps, 1e-9) ** 2 / dt
+            self._scalar_update(i + 3, dth / dt - self.x[i + 3], r_var)
+            self.counters["zupts"] += 1
+            return True
+        blk = slice(i, i + STATE)
+        x5, F, Q = motion_step(self.x[blk], dxr, dyr, dth, dt, n)
+        self.x[blk] = x5
+        P = self.P
+        # P ← F P Fᵀ + Q with F the identity outside this robot's block
+        P[blk, :] = F @ P[blk, :]
+        P[:, blk] = P[:, blk] @ F.T
+        P[blk, blk] += Q
+        self.counters["predictions"] += 1
+        return False
+
+    def _scalar_update(self, idx: int, innov: float, r_var: float) -> None:
+        P = self.P
+        s = P[idx, idx] + r_var
+        k = P[:, idx] / s
+        self.x += k * innov
+        self.P = P - np.outer(k, P[idx])
+        self._wrap()
+
+    def _wrap(self) -> None:
+        th = self.x[2::STATE]
+        self.x[2::STATE] = (th + math.pi) % (2.0 * math.pi) - math.pi
+
+    # -- ranges --------------------------------------------------------------------------------
+
+    def update_ranges(
+        self,
+        rid: int,
+        peers: Sequence[int],
+        ranges_m: npt.ArrayLike,
+        sigmas_m: npt.ArrayLike,
+        offsets_xy: npt.ArrayLike | None = None,
+        consider_peers: bool = False,
+    ) -> RoundResult:
+        """Fuse ranges from robot ``rid`` to robots ``peers``: r_j = ‖p_rid − p_j − o_j‖ + n_j.
+
+        ``offsets_xy`` (k, 2) m: where the ranges were taken relative to now (the virtual-
+        anchor shift of :func:`teamd.localize.anchor_at_instant`: Δp_self − Δp_anchor);
+        zero for a stationary round. Rows with an unknown peer, a non-finite or negative range
+        or sigma are dropped and counted; each remaining range is gated on its innovation
+        against the joint prediction (an NLOS range is long)."""
+        r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+        s = np.asarray(sigmas_m, dtype=np.float64).reshape(-1)
+        k = r.shape[0]
+        if s.shape != (k,) or len(peers) != k:
+            raise GeometryError(f"peers, ranges_m and sigmas_m must have one entry each ({k})")
+        off = np.zeros((k, 2)) if offsets_xy is None else np.asarray(offsets_xy, np.float64)
+        if off.shape != (k, 2):
+            raise GeometryError(f"offsets_xy must be ({k}, 2), got {off.shape}")
+        i = self._base(rid)
+        ok = np.isfinite(r) & (r >= 0) & np.isfinite(s) & (s > 0) & np.isfinite(off).all(1)
+        ok &= np.array([p in self._slot and p != rid for p in peers], dtype=bool)
+        self.counters["rounds"] += 1
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return RoundResult(0, 0)
+        cols = np.array([self._base(int(peers[int(j)])) for j in idx])
+        r, var, off = r[idx], s[idx] ** 2, off[idx]
+        # gate each range on its own innovation at the prediction
+        H, d = self._jacobian(self.x, i, cols, off)
+        S_diag = np.einsum("kn,nm,km->k", H, self.P, H) + var
+        keep = (r - d) ** 2 / S_diag <= self.gate_chi2
+        gated = int(idx.size - keep.sum())
+        self.counters["gated"] += gated
+        if not keep.any():
+            return RoundResult(0, gated)
+        cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
+        x0 = self.x.copy()
+        x = x0.copy()
+        K = np.zeros((x.size, r.size))
+        mask_other = np.ones(x.size, dtype=bool)
+        mask_other[i : i + STATE] = False
+        for _ in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
+            H, d = self._jacobian(x, i, cols, off)
+            PH = self.P @ H.T
+            S = H @ PH
+            S[np.diag_indices(r.size)] += var
+            K = np.linalg.solve(S, PH.T).T
+            if consider_peers:
+                K[mask_other] = 0.0
+            x_new = x0 + K @ (r - d - H @ (x0 - x))
+            done = float(np.max(np.abs(x_new - x))) < 1e-7
+            x = x_new
+            if done:
+                break
+        IKH = np.eye(x.size) - K @ H
+        P = IKH @ self.P @ IKH.T + (K * var) @ K.T  # Joseph form: symmetric PSD
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+            return RoundResult(0, gated)
+        self.x, self.P = x, 0.5 * (P + P.T)
+        self._wrap()
+        self.counters["used"] += int(r.size)
+        return RoundResult(int(r.size), gated)
+
+    def _jacobian(
+        self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        D = x[i : i + 2][None, :] - x[cols[:, None] + np.arange(2)] - off
+        d = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
+        U = D / d[:, None]
+        H = np.zeros((cols.size, x.size))
+        rows = np.arange(cols.size)
+        H[:, i : i + 2] = U
+        H[rows, cols] = -U[:, 0]
+        H[rows, cols + 1] = -U[:, 1]
+        return H, d
+
+    # -- hand-over -------------------------------------------------------------------------------
+
+    def state(self) -> tuple[tuple[int, ...], FloatArray, FloatArray]:
+        """(ids, mean (5N,), covariance (5N, 5N)): what travels to the next mover."""
+        return self.ids, self.x.copy(), self.P.copy()
+
+    @classmethod
+    def from_state(
+        cls,
+        ids: Iterable[int],
+        mean: npt.ArrayLike,
+        cov: npt.ArrayLike,
+        noise: OdomNoise | None = None,
+        gate_chi2: float = 10.83,
+    ) -> TeamFilter:
+        """Rebuild a filter from :meth:`state` (as received); bad shapes or values raise
+        :class:`GeometryError` naming the problem."""
+        ids_t = tuple(int(r) for r in ids)
+        n = STATE * len(ids_t)
+        x = np.asarray(mean, dtype=np.float64).reshape(-1)
+        P = np.asarray(cov, dtype=np.float64)
+        if len(set(ids_t)) != len(ids_t) or list(ids_t) != sorted(ids_t) or not ids_t:
+            raise GeometryError(f"team state ids must be sorted and unique, got {ids_t}")
+        if x.shape != (n,) or P.shape != (n, n):
+            raise GeometryError(f"team state of {len(ids_t)} robots needs ({n},) and ({n}, {n})")
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+            raise GeometryError("team state has non-finite values")
+        if np.min(np.diag(P)) < 0.0 or float(np.max(np.abs(P - P.T))) > 1e-9 * max(
+            1.0, float(np.max(np.abs(P)))
+        ):
+            raise GeometryError("team state covariance is not symmetric with a >= 0 diagonal")
+        zero = np.zeros((3, 3))
+        f = cls(dict.fromkeys(ids_t, (0.0, 0.0, 0.0)), dict.fromkeys(ids_t, zero), noise, gate_chi2)
+        f.x, f.P = x.copy(), 0.5 * (P + P.T)
+        f._wrap()
+        return f
+
+    def set_pose(self, rid: int, pose: tuple[float, float, float], cov: npt.ArrayLike) -> None:
+        """Replace one robot's pose (a re-initialised robot): uncorrelated with the rest."""
+        i = self._base(rid)
+        c = np.asarray(cov, dtype=np.float64)
+        self.P[i : i + 3, :] = 0.0
+        self.P[:, i : i + 3] = 0.0
+        self.P[i : i + 3, i : i + 3] = 0.5 * (c + c.T)
+        self.x[i : i + 3] = pose
+        self.x[i + 2] = wrap_angle(float(pose[2]))
+
+
+class TeamMember:
+    """One robot's view of a :class:`TeamFilter`: the :class:`teamd.localize.Localizer`
+    calls a daemon makes (``predict`` from raw odometry poses, ``pose``), ranges by peer id.
+
+    ``max_odom_step_m``: a larger jump between odometry poses is a reset or glitch; it relatches
+    and is counted (``odom_jumps``), as the Localizer does."""
+
+    def __init__(self, team: TeamFilter, robot_id: int, max_odom_step_m: float = 1.0) -> None:
+        if robot_id not in team:
+            raise ConfigError(f"robot {robot_id} is not in the team filter {team.ids}")
+        self.team = team
+        self.robot_id = robot_id
+        self.max_odom_step_m = max_odom_step_m
+        self._odom: tuple[float, float, float] | None = None
+        self._odom_t: float | None = None
+        self._stamp = 0.0
+        self._n_anchors = 0
+        self.counters = {"odom_rejected": 0, "odom_jumps": 0}
+
+    @property
+    def pose(self) -> PoseEstimate:
+        return self.team.pose(self.robot_id, self._stamp, self._n_anchors)
+
+    def predict(self, odom: tuple[float, float, float], stamp_s: float) -> PoseEstimate:
+        """Apply the odometry increment since the previous call (the first call latches)."""
+        o = tuple(float(v) for v in odom)
+        if len(o) != 3 or not all(math.isfinite(v) for v in o) or not math.isfinite(stamp_s):
+            self.counters["odom_rejected"] += 1
+            return self.pose
+        prev, prev_t = self._odom, self._odom_t
+        self._odom, self._odom_t = (o[0], o[1], o[2]), float(stamp_s)
+        self._stamp = float(stamp_s)
+        if prev is None or prev_t is None:
+            return self.pose
+        c, s = math.cos(prev[2]), math.sin(prev[2])
+        ddx, ddy = o[0] - prev[0], o[1] - prev[1]
+        dxr, dyr = c * ddx + s * ddy, -s * ddx + c * ddy
+        if math.hypot(dxr, dyr) > self.max_odom_step_m:
+            self.counters["odom_jumps"] += 1
+            return self.pose
+        dth = wrap_angle(o[2] - prev[2])
+        self.team.predict(self.robot_id, dxr, dyr, dth, max(float(stamp_s) - prev_t, 0.0))
+        return self.pose
+
+    def update_peers(
+        self,
+        peers: Sequence[int],
+        ranges_m: npt.ArrayLike,
+        sigmas_m: npt.ArrayLike,
+        stamp_s: float,
+        offsets_xy: npt.ArrayLike | None = None,
+        consider_peers: bool = False,
+    ) -> PoseEstimate:
+        res = self.team.update_ranges(
+            self.robot_id, peers, ranges_m, sigmas_m, offsets_xy, consider_peers
+        )
+        self._stamp = float(stamp_s)
+        self._n_anchors = res.used
+        return self.pose

@@ -1,0 +1,162 @@
+"""The joint team filter (teamd.teamfilter) and the motion/range helpers it shares with the
+Localizer: exact cases, weights, gating, hand-over, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from teamd.errors import ConfigError, GeometryError
+from teamd.localize import (
+    OdomNoise,
+    anchor_at_instant,
+    burst_sigma,
+    motion_step,
+    odom_displacement,
+)
+from teamd.teamfilter import STATE, TeamFilter, TeamMember
+
+finite = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+@given(finite, finite, finite, finite, finite, finite)
+def test_virtual_anchor_is_exact(px: float, py: float, ax: float, ay: float, dx: float,
+                                 dy: float) -> None:  # fmt: skip
+    # r(t0) = ‖p(t1) − Δ − a‖ = ‖p(t1) − a'‖ for every geometry, not only to first order
+    a2 = anchor_at_instant((ax, ay), (dx, dy))
+    assert math.hypot(px - a2[0], py - a2[1]) == pytest.approx(
+        math.hypot(px - dx - ax, py - dy - ay), abs=1e-9
+    )
+
+
+def test_odom_displacement_rotates_into_the_team_frame() -> None:
+    # odometry frame rotated by -90° from the team frame: odometry +x is team +y
+    d = odom_displacement((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), math.pi / 2)
+    assert d == pytest.approx((0.0, 1.0), abs=1e-12)
+
+
+def test_burst_sigma_floors_the_spread_at_the_radio_sigma() -> None:
+    assert burst_sigma(0.01, 10, 0.1) == pytest.approx(0.1 / math.sqrt(10))
+    assert burst_sigma(0.3, 9, 0.1) == pytest.approx(0.1)
+    assert burst_sigma(0.05, 0, 0.1) == pytest.approx(0.1)  # n < 1 counts as one sample
+
+
+@given(st.floats(-0.05, 0.05), st.floats(-3.0, 3.0))
+def test_imu_heading_is_not_scaled_by_the_wheel_error(k: float, dth: float) -> None:
+    x = np.array([0.0, 0.0, 0.2, 0.0, k])
+    imu, _, _ = motion_step(x, 0.1, 0.0, dth, 0.1, OdomNoise())
+    wheels, _, _ = motion_step(x, 0.1, 0.0, dth, 0.1, OdomNoise.wheels())
+    assert imu[2] == pytest.approx(math.remainder(0.2 + dth, 2 * math.pi), abs=1e-9)
+    assert wheels[2] == pytest.approx(math.remainder(0.2 + dth / (1 + k), 2 * math.pi), abs=1e-9)
+
+
+def test_odom_noise_rejects_bad_values() -> None:
+    with pytest.raises(ConfigError, match="heading"):
+        OdomNoise(heading="compass")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="gyro_noise_radps"):
+        OdomNoise(gyro_noise_radps=math.nan)
+
+
+def _square(sigma0: float = 0.01) -> TeamFilter:
+    poses = {0: (0.0, 0.0, 0.0), 1: (4.0, 0.0, 0.0), 2: (0.0, 4.0, 0.0), 3: (4.0, 4.0, 0.0)}
+    covs = {r: np.diag([sigma0**2, sigma0**2, 1e-6]) for r in poses}
+    return TeamFilter(poses, covs, OdomNoise())
+
+
+def test_known_motion_and_exact_ranges_recover_the_truth() -> None:
+    f = _square()
+    f.set_pose(3, (3.0, 3.0, 0.0), np.diag([0.5**2, 0.5**2, 1e-6]))  # a poor prior
+    truth = np.array([3.6, 3.2])
+    peers = [0, 1, 2]
+    r = [float(np.hypot(*(truth - np.asarray(p)))) for p in ((0, 0), (4, 0), (0, 4))]
+    f.update_ranges(3, peers, r, [0.01] * 3)
+    f.update_ranges(3, peers, r, [0.01] * 3)
+    p = f.pose(3)
+    assert np.hypot(p.x_m - truth[0], p.y_m - truth[1]) < 0.01
+    # then a known straight 1 m drive along x and exact ranges again
+    m = TeamMember(f, 3)
+    for i in range(11):
+        m.predict((0.1 * i, 0.0, 0.0), 0.1 * i)
+    truth = truth + np.array([1.0, 0.0])
+    r = [float(np.hypot(*(truth - np.asarray(q)))) for q in ((0, 0), (4, 0), (0, 4))]
+    m.update_peers(peers, r, [0.01] * 3, 1.1)
+    assert np.hypot(m.pose.x_m - truth[0], m.pose.y_m - truth[1]) < 0.01
+    assert f.counters["predictions"] == 10
+
+
+def test_an_uncertain_anchor_weighs_less_and_is_corrected_too() -> None:
+    sure, unsure = _square(), _square()
+    unsure.set_pose(1, (4.0, 0.0, 0.0), np.diag([0.3**2, 0.3**2, 1e-6]))
+    for f in (sure, unsure):
+        f.set_pose(3, (3.0, 3.0, 0.0), np.diag([0.5**2, 0.5**2, 1e-6]))
+    # the range to robot 1 is 0.2 m long: it pulls robot 3 when robot 1 is trusted
+    truth = np.array([3.0, 3.0])
+    r = [float(np.hypot(*(truth - np.asarray(q)))) for q in ((0, 0), (4, 0), (0, 4))]
+    r[1] += 0.2
+    for f in (sure, unsure):
+        f.update_ranges(3, [0, 1, 2], r, [0.02] * 3)
+    err_sure = math.hypot(sure.pose(3).x_m - 3.0, sure.pose(3).y_m - 3.0)
+    err_unsure = math.hypot(unsure.pose(3).x_m - 3.0, unsure.pose(3).y_m - 3.0)
+    assert err_unsure < 0.25 * err_sure, (err_unsure, err_sure)
+    # the uncertain anchor is the one that moves, and it is now correlated with robot 3
+    assert math.hypot(unsure.pose(1).x_m - 4.0, unsure.pose(1).y_m) > 0.1
+    assert np.abs(unsure.cross_cov(1, 3)[:2, :2]).max() > 3e-4  # measured 8.1e-4 m²
+
+
+def test_an_nlos_biased_range_is_rejected_by_the_innovation_gate() -> None:
+    f = _square()
+    truth = np.array([2.0, 2.0])
+    f.set_pose(3, (2.0, 2.0, 0.0), np.diag([0.02**2, 0.02**2, 1e-6]))
+    r = [float(np.hypot(*(truth - np.asarray(q)))) for q in ((0, 0), (4, 0), (0, 4))]
+    r[2] += 0.8  # a wall in the way
+    res = f.update_ranges(3, [0, 1, 2], r, [0.03] * 3)
+    assert (res.used, res.gated) == (2, 1)
+    assert math.hypot(f.pose(3).x_m - 2.0, f.pose(3).y_m - 2.0) < 0.02
+
+
+def test_bad_rows_are_dropped_and_unknown_robots_named() -> None:
+    f = _square()
+    res = f.update_ranges(3, [0, 1, 7], [math.nan, -1.0, 2.0], [0.03] * 3)
+    assert (res.used, res.gated) == (0, 0)
+    assert np.isfinite(f.x).all()
+    with pytest.raises(GeometryError, match="robot 9"):
+        f.pose(9)
+    with pytest.raises(GeometryError, match="one entry each"):
+        f.update_ranges(3, [0, 1], [1.0], [0.1])
+    with pytest.raises(ConfigError, match="same robots"):
+        TeamFilter({0: (0.0, 0.0, 0.0)}, {1: np.eye(3)})
+
+
+def test_standing_still_measures_the_gyro_bias() -> None:
+    f = _square()
+    m = TeamMember(f, 2)
+    bias = 8.7e-4  # 0.05 °/s
+    for i in range(201):  # 20 s standing, 10 Hz, heading creeping by the bias alone
+        m.predict((0.0, 0.0, bias * 0.1 * i), 0.1 * i)
+    assert f.bias(2) == pytest.approx(bias, abs=1e-4)
+    assert f.counters["zupts"] == 200
+    assert m.pose.theta_rad == pytest.approx(0.0, abs=1e-9)  # the bias does not turn it
+
+
+def test_state_round_trips_and_bad_state_is_named() -> None:
+    f = _square()
+    f.update_ranges(3, [0, 1, 2], [5.0, 4.0, 4.0], [0.05] * 3)
+    ids, x, P = f.state()
+    g = TeamFilter.from_state(ids, x, P)
+    assert np.allclose(g.x, f.x)
+    assert np.allclose(g.P, f.P)
+    assert g.P.shape == (STATE * 4, STATE * 4)
+    with pytest.raises(GeometryError, match="needs"):
+        TeamFilter.from_state(ids, x[:-1], P)
+    bad = P.copy()
+    bad[0, 1] += 1.0
+    with pytest.raises(GeometryError, match="symmetric"):
+        TeamFilter.from_state(ids, x, bad)
+    with pytest.raises(GeometryError, match="non-finite"):
+        TeamFilter.from_state(ids, np.full_like(x, math.nan), P)
+    with pytest.raises(GeometryError, match="sorted"):
+        TeamFilter.from_state((1, 0, 2, 3), x, P)
