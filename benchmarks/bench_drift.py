@@ -18,6 +18,7 @@ import numpy as np
 
 from teamd.localize import Localizer
 from teamd.smoother import SmootherSettings, Stop, TeamSmoother
+from teamd.teamfilter import TeamFilter
 
 
 def _cpu_us(fn: Callable[[], object], calls: int, blocks: int = 7) -> float:
@@ -64,6 +65,33 @@ def bench_localizer() -> None:
         print(f"predict       {est:5s}    : {_cpu_us(step, 1000):6.0f} µs CPU per odometry step")
 
 
+def bench_team_filter() -> None:
+    """The joint filter for n robots: one stationary round of 3 ranges (a fix), one odometry
+    step of the mover, one zero-velocity step of a standing robot."""
+    rng = np.random.default_rng(2)
+    for n in (4, 8, 16):
+        poses = {r: (1.0 * r, 0.6 * (-1) ** r, 0.0) for r in range(n)}
+        covs = {r: np.diag([1e-4, 1e-4, 1e-6]) for r in range(n)}
+        f = TeamFilter(poses, covs)
+        me = n - 1
+        peers = [n - 2, n - 3, n - 4]
+        truth = np.array(poses[me][:2])
+        r = np.array([np.hypot(*(truth - np.array(poses[p][:2]))) for p in peers])
+
+        def fix(f: TeamFilter = f, r: np.ndarray = r, peers: list[int] = peers) -> None:
+            f.update_ranges(me, peers, r + rng.normal(0, 0.03, 3), np.full(3, 0.0316))
+
+        def drive(f: TeamFilter = f) -> None:
+            f.predict(me, 0.011, 0.0, 0.001, 0.05)
+
+        def stand(f: TeamFilter = f) -> None:
+            f.predict(0, 0.0, 0.0, 4e-5, 0.05)
+
+        print(f"team filter n={n:2d} ({5 * n} states): fix {_cpu_us(fix, 200):6.0f} µs, "
+              f"odometry step {_cpu_us(drive, 1000):5.0f} µs, standing step "
+              f"{_cpu_us(stand, 1000):5.0f} µs CPU")  # fmt: skip
+
+
 def bench_smoother() -> None:
     for window in (12, 24, 48):
         rng = np.random.default_rng(1)
@@ -99,4 +127,5 @@ def bench_smoother() -> None:
 
 if __name__ == "__main__":
     bench_localizer()
+    bench_team_filter()
     bench_smoother()

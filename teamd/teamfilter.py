@@ -47,6 +47,13 @@ class RoundResult:
     gated: int
 
 
+def mask_other(i: int, n: int) -> npt.NDArray[np.bool_]:
+    """Every state but robot block ``i`` (the consider states of a Schmidt update)."""
+    out = np.ones(n, dtype=bool)
+    out[i : i + STATE] = False
+    return out
+
+
 class TeamFilter:
     """Joint EKF over robots ``ids``; see the module docstring.
 
@@ -194,54 +201,68 @@ class TeamFilter:
             return RoundResult(0, 0)
         cols = np.array([self._base(int(peers[int(j)])) for j in idx])
         r, var, off = r[idx], s[idx] ** 2, off[idx]
+        # H is non-zero only in the mover's and the peers' (x, y) columns: work on those
+        nz = np.concatenate(([i, i + 1], (cols[:, None] + np.arange(2)).ravel()))
+        Hs, d = self._jacobian(self.x, i, cols, off)
+        Pnz = self.P[:, nz]
+        S_diag = np.einsum("kq,qp,kp->k", Hs, Pnz[nz], Hs) + var
         # gate each range on its own innovation at the prediction
-        H, d = self._jacobian(self.x, i, cols, off)
-        S_diag = np.einsum("kn,nm,km->k", H, self.P, H) + var
         keep = (r - d) ** 2 / S_diag <= self.gate_chi2
         gated = int(idx.size - keep.sum())
         self.counters["gated"] += gated
         if not keep.any():
             return RoundResult(0, gated)
-        cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
+        if not keep.all():
+            cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
+            nz = np.concatenate(([i, i + 1], (cols[:, None] + np.arange(2)).ravel()))
+            Pnz = self.P[:, nz]
         x0 = self.x.copy()
-        x = x0.copy()
-        K = np.zeros((x.size, r.size))
-        mask_other = np.ones(x.size, dtype=bool)
-        mask_other[i : i + STATE] = False
+        x = x0
+        m = r.size
+        K = PH = np.zeros((x.size, m))
         for _ in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
-            H, d = self._jacobian(x, i, cols, off)
-            PH = self.P @ H.T
-            S = H @ PH
-            S[np.diag_indices(r.size)] += var
+            Hs, d = self._jacobian(x, i, cols, off)
+            PH = Pnz @ Hs.T
+            S = Hs @ PH[nz]
+            S[np.diag_indices(m)] += var
             K = np.linalg.solve(S, PH.T).T
             if consider_peers:
-                K[mask_other] = 0.0
-            x_new = x0 + K @ (r - d - H @ (x0 - x))
-            done = float(np.max(np.abs(x_new - x))) < 1e-7
+                K[mask_other(i, x.size)] = 0.0
+            x_new = x0 + K @ (r - d - Hs @ (x0[nz] - x[nz]))
+            done = float(np.max(np.abs(x_new[nz] - x[nz]))) < 1e-6
             x = x_new
             if done:
                 break
-        IKH = np.eye(x.size) - K @ H
-        P = IKH @ self.P @ IKH.T + (K * var) @ K.T  # Joseph form: symmetric PSD
+        if consider_peers:
+            # Schmidt (consider) update: the Joseph form, since K is not the optimal gain
+            H = np.zeros((m, x.size))
+            H[:, nz] = Hs
+            IKH = np.eye(x.size) - K @ H
+            P = IKH @ self.P @ IKH.T + (K * var) @ K.T
+        else:
+            P = self.P - K @ PH.T  # optimal gain: P − K S Kᵀ = P − K (P Hᵀ)ᵀ
         if not (np.isfinite(x).all() and np.isfinite(P).all()):
             return RoundResult(0, gated)
         self.x, self.P = x, 0.5 * (P + P.T)
         self._wrap()
-        self.counters["used"] += int(r.size)
-        return RoundResult(int(r.size), gated)
+        self.counters["used"] += m
+        return RoundResult(m, gated)
 
     def _jacobian(
         self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
+        """Ranges predicted at ``x`` and their Jacobian on the columns (mover x, y, then each
+        peer's x, y): (m, 2 + 2m)."""
         D = x[i : i + 2][None, :] - x[cols[:, None] + np.arange(2)] - off
         d = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
         U = D / d[:, None]
-        H = np.zeros((cols.size, x.size))
-        rows = np.arange(cols.size)
-        H[:, i : i + 2] = U
-        H[rows, cols] = -U[:, 0]
-        H[rows, cols + 1] = -U[:, 1]
-        return H, d
+        m = cols.size
+        Hs = np.zeros((m, 2 + 2 * m))
+        Hs[:, :2] = U
+        rows = np.arange(m)
+        Hs[rows, 2 + 2 * rows] = -U[:, 0]
+        Hs[rows, 3 + 2 * rows] = -U[:, 1]
+        return Hs, d
 
     # -- hand-over -------------------------------------------------------------------------------
 

@@ -702,7 +702,8 @@ def test_mark_stop_returns_the_corrected_motion_and_a_growing_covariance() -> No
     inc, cov = loc.mark_stop()
     assert inc == pytest.approx((1.0, 0.0, 0.0), abs=1e-9)
     assert cov[1, 1] > 0.0
-    assert cov[2, 2] == pytest.approx(OdomNoise().drift_var_per_m, rel=1e-6)
+    # 1 m over 5 s with the IMU heading: the gyro's angle random walk only
+    assert cov[2, 2] == pytest.approx(OdomNoise().gyro_noise_radps ** 2 * 5.0, rel=1e-6)
     assert loc.mark_stop()[0] == (0.0, 0.0, 0.0)
 
 

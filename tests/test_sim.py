@@ -40,7 +40,9 @@ def room(
     return World("room", occ, RES, (0.0, 0.0), Scenario("room", robots, 60.0))
 
 
-QUIET = SimParams(odom_noise_var_m2=0.0, lidar_sigma_m=0.0, uwb_sigma_m=0.0)
+QUIET = SimParams(
+    odom_noise_var_m2=0.0, lidar_sigma_m=0.0, uwb_sigma_m=0.0, gyro_noise_radps_rt_hz=0.0
+)
 
 
 def drive_straight(sim: Simulation, robot_id: int, v: float, seconds: float) -> None:
@@ -140,7 +142,7 @@ def test_odometry_noise_is_a_random_walk_in_distance() -> None:
     n = 40
     starts = [(1.0, 0.3 + 0.14 * i, 0.0) for i in range(n)]
     world = room(starts, size_m=(10.0, 6.5))
-    params = SimParams(odom_noise_var_m2=var, robots_collide=False)
+    params = SimParams(odom_noise_var_m2=var, robots_collide=False, odom_heading="wheels")
     sim = Simulation(world, params, record=False)
     for rid in sim.robot_ids:
         sim.set_command(rid, 0.2, 0.0)

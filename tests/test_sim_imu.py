@@ -30,9 +30,11 @@ def _heading_error_after(params: SimParams, seconds: float, seed: int = 0) -> fl
 
 
 def test_imu_heading_drifts_far_less_than_wheel_heading() -> None:
-    wheels = [_heading_error_after(SimParams(), 60.0, seed) for seed in range(4)]
+    wheels = [
+        _heading_error_after(SimParams(odom_heading="wheels"), 60.0, seed) for seed in range(4)
+    ]
     imu = [_heading_error_after(SimParams(odom_heading="imu"), 60.0, seed) for seed in range(4)]
-    # 12 m driven: wheel heading random-walks ~1.6 deg/sqrt(m); the IMU's walk is 1e-4 rad/s/√Hz
+    # 12 m driven: wheel heading random-walks ~1.6 deg/sqrt(m); the IMU's walk is 1.7e-4 rad/s/√Hz
     assert max(imu) < 0.01
     assert sum(imu) < 0.2 * sum(wheels)
 

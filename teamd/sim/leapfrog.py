@@ -329,7 +329,9 @@ class _Harness:
         kwargs = dict(cfg.localizer_kwargs)
 
         def default_make(rid: int, pose: tuple[float, float, float]) -> Localizer:
-            return Localizer(pose, estimator=cfg.estimator, **kwargs)  # type: ignore[arg-type]
+            # "team" takes the per-robot filter's noise model and initial covariance
+            kind = "ekf" if cfg.estimator == "team" else cfg.estimator
+            return Localizer(pose, estimator=kind, **kwargs)  # type: ignore[arg-type]
 
         mk = make if make is not None else default_make
         self.team: TeamFilter | None = None
