@@ -27,6 +27,7 @@ from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from teamd.config import AgentConfig
 from teamd.drive import DriveParams, drive_command
@@ -46,6 +47,7 @@ from teamd.localize import (
 )
 from teamd.mesh import Mesh, Overflow, Query
 from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
+from teamd.teamfilter import TeamFilter, TeamMember
 from teamd.teaminit import RangeMatrix, heading_and_handedness
 from teamd.tilestore import TileStore
 from teamd.wire import (
@@ -55,6 +57,7 @@ from teamd.wire import (
     PoseMsg,
     RangeObs,
     RangesMsg,
+    TeamStateMsg,
     TileMsg,
     TileRequest,
     decode,
@@ -63,6 +66,8 @@ from teamd.wire import (
 )
 
 log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
 
 __all__ = ["Agent", "AgentDevices", "NeighbourTable", "PoseHistory"]
 
@@ -88,6 +93,7 @@ class Neighbour:
     stamp_s: float
     received_s: float
     mirrored: bool = False
+    theta_var: float = 0.05**2
 
     def in_frame(self, mirrored: bool) -> Neighbour:
         """This neighbour's coordinates in a frame of the given handedness."""
@@ -96,7 +102,7 @@ class Neighbour:
         c = self.cov_xy
         return Neighbour(
             self.robot_id, (-self.xy[0], self.xy[1]), (c[0], -c[1], -c[2], c[3]), self.moving,
-            self.source, self.stamp_s, self.received_s, mirrored,
+            self.source, self.stamp_s, self.received_s, mirrored, self.theta_var,
         )  # fmt: skip
 
 
@@ -119,7 +125,7 @@ class NeighbourTable:
         c = msg.cov
         self._by_id[msg.robot] = Neighbour(
             msg.robot, (msg.x, msg.y), (c[0], c[1], c[3], c[4]), msg.moving, msg.source,
-            msg.t, received_s, msg.mirrored,
+            msg.t, received_s, msg.mirrored, c[8],
         )  # fmt: skip
 
     def forget(self, robot_id: int) -> None:
@@ -229,6 +235,12 @@ class AgentCounters:
     queries_served: int = 0
     device_errors: int = 0
     schedule_reforms: int = 0
+    team_rounds: int = 0  # stationary rounds fused into the joint team filter
+    team_no_stop_round: int = 0  # own windows that ended before a stationary round
+    team_states_sent: int = 0
+    team_states_adopted: int = 0
+    team_states_bad: int = 0
+    team_rebuilds: int = 0
 
 
 class Agent:
@@ -261,9 +273,16 @@ class Agent:
             cov0 = np.diag([0.05**2, 0.05**2, math.pi**2])
         else:
             cov0 = None
+        # estimator "team": the joint filter travels from mover to mover (teamd.teamfilter);
+        # the robot's own EKF still gives its live pose while it drives
+        self.uses_team = config.estimator == "team"
+        self.team: TeamFilter | None = None
+        self._team_t = -math.inf  # team time of the joint state held
+        self._team_me: TeamMember | None = None  # set during this robot's own window
+        self._team_fused = False
         self.localizer = Localizer(
             pose0,
-            estimator=config.estimator,
+            estimator="ekf" if self.uses_team else config.estimator,
             stamp_s=clock.now(),
             initial_cov=cov0,
             odom_noise=OdomNoise() if config.odom_heading == "imu" else OdomNoise.wheels(),
@@ -344,6 +363,8 @@ class Agent:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._radio_receive(), name=f"r{self.id}-radio-receive")
                 tg.create_task(self._ranges_receive(), name=f"r{self.id}-ranges-receive")
+                if self.uses_team:
+                    tg.create_task(self._team_receive(), name=f"r{self.id}-team-receive")
                 tg.create_task(self._membership(), name=f"r{self.id}-membership")
                 tg.create_task(self._odometry(), name=f"r{self.id}-odometry")
                 tg.create_task(self._tdma_window(), name=f"r{self.id}-tdma-window")
@@ -376,6 +397,95 @@ class Agent:
             if isinstance(msg, RangesMsg) and msg.window == 0 and msg.robot != self.id:
                 for o in msg.anchors:
                     self._matrix.add(msg.robot, o.peer, o.mean_m)
+
+    # -- the joint team filter (estimator "team") -------------------------------------------------
+    async def _team_receive(self) -> None:
+        """Adopt the newest joint state another robot published at the end of its window."""
+        async for msg in self._valid_messages(self.keys.all_team_states(), Overflow.LATEST_PER_KEY):
+            if not isinstance(msg, TeamStateMsg) or msg.robot == self.id or msg.t <= self._team_t:
+                continue
+            n = len(msg.mean)
+            try:
+                cov = np.frombuffer(msg.cov, dtype="<f8").reshape(n, n)
+                f = TeamFilter.from_state(msg.ids, msg.mean, cov, self.localizer.odom_noise)
+            except (GeometryError, ValueError) as exc:
+                self.counters.team_states_bad += 1
+                log.warning("robot %d: team state from %d dropped: %s", self.id, msg.robot, exc)
+                continue
+            if self._team_me is not None:
+                continue  # this robot's own window: its state is the newest
+            self.team, self._team_t = f, msg.t
+            self.counters.team_states_adopted += 1
+            if self.id in f and not self.moving:
+                self._take_team_pose(self.clock.now())
+
+    def _take_team_pose(self, stamp_s: float) -> None:
+        assert self.team is not None
+        p = self.team.pose(self.id)
+        self.localizer.reset((p.x_m, p.y_m, p.theta_rad), p.covariance, stamp_s, "fix")
+        self.history.append(stamp_s, (p.x_m, p.y_m, p.theta_rad))
+
+    def _team_begin(self, odom: Odometry) -> None:
+        """At the start of this robot's window: the joint state to continue (rebuilt from the
+        published marginals when the team changed), with this robot's own gyro bias and wheel
+        scale, which it measured while standing."""
+        members = [self.id]
+        for rid in sorted(self.alive - {self.id}):
+            if self.neighbours.get(rid) is not None:
+                members.append(rid)
+        members.sort()
+        f = self.team
+        if f is None or set(f.ids) != set(members):
+            poses: dict[int, tuple[float, float, float]] = {}
+            covs: dict[int, FloatArray] = {}
+            for rid in members:
+                nb = self.neighbours.get(rid)
+                if f is not None and rid in f:
+                    p = f.pose(rid)
+                    poses[rid], covs[rid] = (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)
+                elif rid == self.id or nb is None:
+                    p = self.pose
+                    poses[rid], covs[rid] = (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)
+                else:
+                    nb = nb.in_frame(self.mirrored)
+                    c = nb.cov_xy
+                    poses[rid] = (nb.xy[0], nb.xy[1], 0.0)
+                    covs[rid] = np.array(
+                        [[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]]
+                    )
+            f = TeamFilter(poses, covs, self.localizer.odom_noise)
+            self.team = f
+            self.counters.team_rebuilds += 1
+        f.set_systematic(self.id, *self.localizer.systematic())
+        self._team_me = TeamMember(f, self.id)
+        self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+        self._team_fused = False
+
+    def _team_fuse(self, obs: Sequence[_Obs]) -> None:
+        """A round taken standing, after the drive: into the joint filter, then published."""
+        me = self._team_me
+        if me is None or self._team_fused:
+            return
+        stamp = max(o.stamp_s for o in obs)
+        sig = [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs]
+        me.update_peers([o.nb.robot_id for o in obs], [o.mean_m for o in obs], sig, stamp)
+        self._team_fused = True
+        self.counters.team_rounds += 1
+        self._take_team_pose(stamp)
+        self._team_end(stamp)
+
+    def _team_end(self, stamp_s: float) -> None:
+        f = self.team
+        if f is None:
+            return
+        ids, mean, cov = f.state()
+        msg = TeamStateMsg(
+            robot=self.id, t=stamp_s, ids=ids, mean=tuple(float(v) for v in mean),
+            cov=np.ascontiguousarray(cov, dtype="<f8").tobytes(),
+        )  # fmt: skip
+        self.mesh.put(self.keys.team_state(self.id), encode(msg))
+        self._team_t = stamp_s
+        self.counters.team_states_sent += 1
 
     # -- membership ---------------------------------------------------------------------------
     async def _membership(self) -> None:
@@ -418,6 +528,8 @@ class Agent:
                 continue
             self._odo_history.append(odom.stamp_s, (odom.x_m, odom.y_m, odom.theta_rad))
             est = self.localizer.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+            if self._team_me is not None:
+                self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
             self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
             await self.clock.sleep(period)
 
@@ -661,9 +773,22 @@ class Agent:
             # over from a robot that just died is taken at once, not a window later.
             slot = await self._timer.wait_window()
             self._window += 1
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._drive(slot.buffer_start_s), name=f"r{self.id}-drive")
-                tg.create_task(self._range_until(slot.end_s), name=f"r{self.id}-ranging")
+            drive_end = slot.buffer_start_s
+            if self.uses_team:
+                # stop early enough for one round of ranges standing: the joint filter's input
+                drive_end = max(slot.start_s, drive_end - self.config.team_stop_round_s)
+                self._team_begin(await self._odometry_now())
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._drive(drive_end), name=f"r{self.id}-drive")
+                    tg.create_task(self._range_until(slot.end_s), name=f"r{self.id}-ranging")
+            finally:
+                if self._team_me is not None:
+                    if not self._team_fused:
+                        self.counters.team_no_stop_round += 1
+                        self._take_team_pose(self.clock.now())
+                        self._team_end(self.clock.now())
+                    self._team_me = None
             await self.clock.sleep_until(slot.end_s)
 
     def _target_heading(self) -> float:
@@ -740,9 +865,12 @@ class Agent:
                 await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
                 continue
             obs: list[_Obs] = []
+            started_moving = self.moving
             for nb in anchors:
                 if self.clock.now() >= end_s:
                     break
+                if self.uses_team and started_moving and not self.moving:
+                    break  # the drive stopped: start the standing round at once
                 t_start = self.devices.radio.now_s()
                 reading = await self.devices.radio.range(
                     nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
@@ -757,6 +885,8 @@ class Agent:
                 obs.append(o)
             if obs:
                 self._apply_ranges(obs)
+                if self.uses_team and not started_moving and not self.moving:
+                    self._team_fuse(obs)
 
     def _choose_anchors(self) -> list[Neighbour]:
         # In concurrent mode (the paper's simulation setting) everyone drives and ranges at

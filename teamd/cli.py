@@ -77,7 +77,7 @@ def sim(
         20.0
     ),
     mode: Annotated[str, typer.Option(help="tdma or concurrent")] = "tdma",
-    estimator: Annotated[str, typer.Option(help="paper, fix or ekf")] = "ekf",
+    estimator: Annotated[str, typer.Option(help="paper, fix, ekf or team")] = "ekf",
     lidar_hz: Annotated[float, typer.Option(help="LiDAR rate in Hz (paper: 5, throttled 0.1)")] = (
         5.0
     ),

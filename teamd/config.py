@@ -74,7 +74,11 @@ class AgentConfig(_Strict):
     mode: Literal["tdma", "concurrent"] = "tdma"
     window_s: Annotated[float, Field(gt=0)] = 5.0
     buffer_s: Annotated[float, Field(ge=0)] = 0.3
-    estimator: Literal["paper", "fix", "ekf"] = "ekf"
+    # "team": the joint filter handed from mover to mover (teamd.teamfilter; TDMA only)
+    estimator: Literal["paper", "fix", "ekf", "team"] = "ekf"
+    # estimator "team": the drive stops this long before the window's buffer, so one round of
+    # ranges is taken standing (3 anchors x 10 samples at the Pozyx's 20 Hz = 1.5 s)
+    team_stop_round_s: Annotated[float, Field(ge=0)] = 2.0
     # Where the base's odometry heading comes from (teamd.localize.OdomNoise.heading): the
     # TurtleBot3 firmware's IMU yaw, or the wheels (use_imu: false).
     odom_heading: Literal["imu", "wheels"] = "imu"
@@ -108,6 +112,20 @@ class AgentConfig(_Strict):
     devices: HardwareDevices | SimDevices = Field(
         default_factory=HardwareDevices, discriminator="kind"
     )
+
+    @model_validator(mode="after")
+    def _team_needs_turns(self) -> AgentConfig:
+        if self.estimator == "team" and self.mode != "tdma":
+            raise ValueError(
+                "estimator 'team' needs mode 'tdma': the joint filter is handed from mover to"
+                " mover, and in concurrent mode everyone moves at once"
+            )
+        if self.estimator == "team" and self.team_stop_round_s >= self.window_s - self.buffer_s:
+            raise ValueError(
+                f"team_stop_round_s {self.team_stop_round_s} leaves no time to drive in a"
+                f" {self.window_s} s window"
+            )
+        return self
 
     @model_validator(mode="after")
     def _schedule_allowed(self) -> AgentConfig:

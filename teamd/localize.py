@@ -2058,6 +2058,15 @@ class Localizer:
         """The estimated wheel scale error k, odometry = (1 + k) × truth (``ekf``; else 0)."""
         return 0.0 if self._fusion is None else float(self._fusion.x[4])
 
+    def systematic(self) -> tuple[float, float, float, float]:
+        """(gyro bias rad/s, its variance, wheel scale error, its variance) as ``ekf`` has
+        estimated them; the priors (0 and ``OdomNoise`` σ²) for the other estimators."""
+        f = self._fusion
+        if f is None:
+            n = self.odom_noise
+            return 0.0, n.gyro_bias_sigma_radps**2, 0.0, n.scale_sigma**2
+        return float(f.x[3]), float(f.P[3, 3]), float(f.x[4]), float(f.P[4, 4])
+
     def reset(
         self,
         pose: tuple[float, float, float] | npt.ArrayLike,

@@ -54,7 +54,7 @@ class MissionSettings(BaseModel):
     duration_s: float | None = None
     speedup: float = Field(20.0, gt=0)
     mode: Literal["tdma", "concurrent"] = "tdma"
-    estimator: Literal["paper", "fix", "ekf"] = "ekf"
+    estimator: Literal["paper", "fix", "ekf", "team"] = "ekf"
     lidar_rate_hz: float = Field(5.0, gt=0)
     seed: int = 0
     out_dir: Path = Path("teamd-out")

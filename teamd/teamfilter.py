@@ -22,7 +22,7 @@ filter's (:func:`teamd.localize.motion_step`). Size: 5N states, (5N)² covarianc
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,8 +64,8 @@ class TeamFilter:
 
     def __init__(
         self,
-        poses: dict[int, tuple[float, float, float]],
-        covs: dict[int, npt.ArrayLike],
+        poses: Mapping[int, tuple[float, float, float]],
+        covs: Mapping[int, npt.ArrayLike],
         noise: OdomNoise | None = None,
         gate_chi2: float = 10.83,
     ) -> None:
@@ -300,6 +300,21 @@ class TeamFilter:
         f.x, f.P = x.copy(), 0.5 * (P + P.T)
         f._wrap()
         return f
+
+    def set_systematic(
+        self, rid: int, bias_radps: float, bias_var: float, scale: float, scale_var: float
+    ) -> None:
+        """Replace one robot's gyro bias and wheel scale with its own estimates (measured while
+        it stood, outside the joint filter), uncorrelated with the rest."""
+        vals = (bias_radps, bias_var, scale, scale_var)
+        if not all(math.isfinite(v) for v in vals) or bias_var < 0 or scale_var < 0:
+            raise GeometryError(f"robot {rid}: bias/scale estimates must be finite, got {vals}")
+        i = self._base(rid)
+        for j, (v, var) in enumerate(((bias_radps, bias_var), (scale, scale_var)), start=3):
+            self.P[i + j, :] = 0.0
+            self.P[:, i + j] = 0.0
+            self.P[i + j, i + j] = var
+            self.x[i + j] = v
 
     def set_pose(self, rid: int, pose: tuple[float, float, float], cov: npt.ArrayLike) -> None:
         """Replace one robot's pose (a re-initialised robot): uncorrelated with the rest."""

@@ -9,6 +9,8 @@ zeros)::
     team/<team>/robot/<id>/pose          PoseMsg, 10 Hz (paper Table II: position publish rate)
     team/<team>/robot/<id>/map/<tx>_<ty> TileMsg, changed tiles at 1 Hz (paper Table II: map rate)
     team/<team>/robot/<id>/ranges        RangesMsg, one per TDMA window (pose-graph input)
+    team/<team>/robot/<id>/teamstate     TeamStateMsg, the joint team filter after the sender's
+                                         window (estimator "team"), for the next mover
     team/<team>/robot/<id>/status        StatusMsg, health and counters
     team/<team>/robot/<id>/alive         liveliness token (no payload): the robot is in the team
     team/<team>/robot/<id>/map/**        queryable; the query payload is a TileRequest and the
@@ -60,6 +62,9 @@ zlib of 4096 int8 cells: at most 4116 B even for noise (zlib's compressBound), s
 64-cell tile always fits. A larger ``data`` is dropped as "oversize" before anyone inflates it."""
 
 MAX_ROBOT_ID: Final = 65535
+MAX_TEAM_STATE_ROBOTS: Final = 32
+"""Largest team in a TeamStateMsg: 160 states, a 205 kB covariance (under MAX_PAYLOAD)."""
+TEAM_STATE_DIM: Final = 5
 MAX_ANCHORS: Final = 64
 MAX_TILE_INDEX: Final = 1 << 20
 MAX_DICT_ENTRIES: Final = 64
@@ -108,6 +113,7 @@ class KeyKind(enum.StrEnum):
     STATUS = "status"
     ALIVE = "alive"
     MAP_QUERY = "map_query"
+    TEAM_STATE = "teamstate"
 
 
 class ParsedKey(NamedTuple):
@@ -121,6 +127,7 @@ _LEAF_KINDS: Final = {
     "ranges": KeyKind.RANGES,
     "status": KeyKind.STATUS,
     "alive": KeyKind.ALIVE,
+    "teamstate": KeyKind.TEAM_STATE,
 }
 
 
@@ -208,6 +215,12 @@ class Keys:
 
     def all_ranges(self) -> str:
         return f"{self.prefix}/robot/*/ranges"
+
+    def team_state(self, robot_id: int) -> str:
+        return f"{self.robot(robot_id)}/teamstate"
+
+    def all_team_states(self) -> str:
+        return f"{self.prefix}/robot/*/teamstate"
 
     def all_status(self) -> str:
         return f"{self.prefix}/robot/*/status"
@@ -425,10 +438,37 @@ class TileRequest(_Wire):
         return held is None or version > held
 
 
-Message = PoseMsg | TileMsg | RangesMsg | StatusMsg | TileRequest
+class TeamStateMsg(_Wire):
+    """The joint team filter (``teamd.teamfilter``) as the sender left it at the end of its
+    TDMA window: robot ``ids`` (sorted), the mean (5 per robot: x_m, y_m, theta_rad, gyro bias
+    rad/s, wheel scale error) and the full covariance as little-endian float64, row-major."""
+
+    t: float  # s, team clock: the newest state wins
+    ids: Annotated[tuple[RobotId, ...], Field(min_length=1, max_length=MAX_TEAM_STATE_ROBOTS)]
+    mean: Annotated[tuple[float, ...], Field(max_length=TEAM_STATE_DIM * MAX_TEAM_STATE_ROBOTS)]
+    cov: Annotated[bytes, Field(max_length=8 * (TEAM_STATE_DIM * MAX_TEAM_STATE_ROBOTS) ** 2)]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> TeamStateMsg:
+        n = TEAM_STATE_DIM * len(self.ids)
+        if list(self.ids) != sorted(set(self.ids)):
+            raise ValueError("ids must be sorted and unique")
+        if self.robot not in self.ids:
+            raise ValueError("the sender must be in ids")
+        if len(self.mean) != n or len(self.cov) != 8 * n * n:
+            raise ValueError(f"{len(self.ids)} robots need {n} means and {n}x{n} covariances")
+        return self
+
+
+Message = PoseMsg | TileMsg | RangesMsg | StatusMsg | TileRequest | TeamStateMsg
 
 _MessageModel = (
-    type[PoseMsg] | type[TileMsg] | type[RangesMsg] | type[StatusMsg] | type[TileRequest]
+    type[PoseMsg]
+    | type[TileMsg]
+    | type[RangesMsg]
+    | type[StatusMsg]
+    | type[TileRequest]
+    | type[TeamStateMsg]
 )
 _MODEL_OF_KIND: Final[dict[KeyKind, _MessageModel]] = {
     KeyKind.POSE: PoseMsg,
@@ -436,6 +476,7 @@ _MODEL_OF_KIND: Final[dict[KeyKind, _MessageModel]] = {
     KeyKind.RANGES: RangesMsg,
     KeyKind.STATUS: StatusMsg,
     KeyKind.MAP_QUERY: TileRequest,
+    KeyKind.TEAM_STATE: TeamStateMsg,
 }
 
 

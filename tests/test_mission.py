@@ -110,3 +110,25 @@ async def test_four_agents_and_a_sink_localise_and_map(world: str, tmp_path: Pat
     written = read_map_server(tmp_path / "merged.yaml")
     assert np.array_equal(written.occupancy, occupancy)
     assert written.origin[:2] == pytest.approx(origin)
+
+
+@pytest.mark.slow
+async def test_the_team_filter_travels_with_the_turn_and_localises(tmp_path: Path) -> None:
+    """estimator "team": each mover continues the joint filter the previous one published.
+
+    Measured (corridor, 120 simulated s at 10x): RMSE 0.018 m, max 0.049 m, 6 standing rounds
+    fused per robot; the per-robot EKF on the same run: RMSE 0.067 m, max 0.150 m."""
+    settings = MissionSettings(
+        world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
+        progress=False, write_logs=False, estimator="team",
+    )  # fmt: skip
+    m = (await mission(settings)).metrics
+    assert m["localization"]["overall"]["rmse_m"] < 0.06, m["localization"]["overall"]
+    for rid in ("0", "1", "2", "3"):
+        c = _dig(m, "agents", rid, "counters")
+        assert m["localization"][rid]["max_m"] < 0.2, (rid, m["localization"][rid])
+        assert c["team_rounds"] >= 4, (rid, c)
+        assert c["team_states_adopted"] >= 10, (rid, c)
+        assert c["team_states_bad"] == 0, (rid, c)
+    # one robot built the first joint state; everyone else continued it
+    assert sum(_dig(m, "agents", r, "counters", "team_rebuilds") for r in "0123") == 1

@@ -89,10 +89,10 @@ def test_config_is_headless_with_the_requested_filter(tmp_path: Path) -> None:
     assert keys["rawlog_file"] == str(tmp_path / "sf.rawlog")
     assert float(keys["LF_maxRange"]) == 3.5
     assert keys["RANDOM_SEED"] == "0"
-    # GMapping-style: filter and map update only after 0.5 m or 25° of odometry.
-    assert float(keys["localizeLinDistance"]) == 0.5
-    assert float(keys["localizeAngDistance_deg"]) == 25.0
-    assert float(keys["insertionLinDistance"]) == 0.5
+    # GMapping's defaults: filter and map update only after 1.0 m or 0.5 rad of odometry.
+    assert float(keys["localizeLinDistance"]) == 1.0
+    assert float(keys["localizeAngDistance_deg"]) == pytest.approx(math.degrees(0.5), abs=0.01)
+    assert float(keys["insertionLinDistance"]) == 1.0
 
 
 def test_settings_refuse_typos() -> None:

@@ -30,6 +30,7 @@ from teamd.wire import (
     RangeObs,
     RangesMsg,
     StatusMsg,
+    TeamStateMsg,
     TileMsg,
     TileRequest,
     decode,
@@ -505,3 +506,48 @@ def test_models_refuse_bad_values_at_construction() -> None:
     msg = PoseMsg.model_validate(a_pose())
     with pytest.raises(ValueError, match="frozen"):
         msg.x = 2.0  # type: ignore[misc]
+
+
+def _team_state(n: int = 4, robot: int = 2) -> dict[str, object]:
+    dim = 5 * n
+    cov = np.eye(dim) * 1e-4
+    return {
+        "v": SCHEMA_VERSION,
+        "robot": robot,
+        "t": 12.5,
+        "ids": list(range(n)),
+        "mean": [0.1 * i for i in range(dim)],
+        "cov": cov.astype("<f8").tobytes(),
+    }
+
+
+def test_team_state_round_trips_exactly() -> None:
+    fields = _team_state()
+    msg = decode(KEYS.team_state(2), msgpack.packb(fields), KEYS)
+    assert isinstance(msg, TeamStateMsg)
+    assert KEYS.parse(KEYS.team_state(2)).kind is KeyKind.TEAM_STATE
+    cov = np.frombuffer(msg.cov, dtype="<f8").reshape(20, 20)
+    assert np.array_equal(cov, np.eye(20) * 1e-4)
+    again = decode(KEYS.team_state(2), encode(msg), KEYS)
+    assert again == msg
+    # 16 robots: 80 states, a 51 kB covariance, well under the payload limit
+    assert len(encode(TeamStateMsg.model_validate(_team_state(16)))) < 60_000
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"ids": [0, 1, 3, 2]}, DropReason.SCHEMA),  # not sorted
+        ({"ids": [0, 1, 2, 2]}, DropReason.SCHEMA),  # repeated
+        ({"mean": [0.0] * 19}, DropReason.SCHEMA),  # 4 robots need 20
+        ({"cov": b"\x00" * 100}, DropReason.SCHEMA),  # not 20 x 20 float64
+        ({"ids": [0, 1, 3, 4]}, DropReason.SCHEMA),  # the sender is not in it
+        ({"mean": [math.nan] * 20}, DropReason.NAN),
+        ({"ids": list(range(33))}, DropReason.SCHEMA),  # beyond MAX_TEAM_STATE_ROBOTS
+    ],
+)
+def test_bad_team_states_are_dropped_with_their_reason(
+    change: dict[str, object], reason: DropReason
+) -> None:
+    fields = {**_team_state(), **change}
+    assert reason_of(KEYS.team_state(2), msgpack.packb(fields)) is reason

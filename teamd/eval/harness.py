@@ -37,6 +37,7 @@ import logging
 import math
 import multiprocessing
 import shlex
+import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -70,7 +71,7 @@ from teamd.grid import GridConfig, OccupancyGrid, TruthGrid, compare_maps, merge
 from teamd.localize import Localizer
 from teamd.mission import MissionSettings, mission
 from teamd.sim.export import write_carmen
-from teamd.sim.logs import SensorLog, read_sensor_log
+from teamd.sim.logs import RobotLog, SensorLog, read_sensor_log
 from teamd.sim.world import World, load_world
 
 __all__ = ["EvalSettings", "run"]
@@ -293,10 +294,13 @@ def world_truth(world: World) -> TruthGrid:
 
 
 def seen_truth(whole: TruthGrid, slog: SensorLog) -> TruthGrid:
-    """``whole`` restricted to what the log's scans covered from the true poses."""
+    """``whole`` restricted to what the log's scans covered from the true poses.
+
+    By the agents' rule, the densest any method here uses: a cell that a method's map may
+    rightly know is inside, whichever subset of the scans the method took."""
     poses = {rid: slog.robots[rid].scan_true_pose for rid in slog.robot_ids}
     end = max((float(r.scan_t_s[-1]) for r in slog.robots.values() if r.n_scans), default=0.0)
-    _, replay = _replay(whole, slog, poses, np.array([end]))
+    _, replay = _replay(whole, slog, poses, np.array([end]), agent_rule=True)
     return em.restrict_truth(whole, em.observed_region(whole, replay.merged()))
 
 
@@ -656,6 +660,10 @@ def team_cpu(slog: SensorLog, estimator: Estimator, truth: TruthGrid) -> dict[st
 
 def _mission(s: EvalSettings, world: str, est: Estimator, mode: Mode, hz: float) -> Run:
     out = s.out_dir / "runs" / run_key(world, est, mode, hz)
+    if out.exists():
+        # A sink resumes from its state directory: a previous run's tiles must not leak in.
+        log.info("removing the previous %s", out)
+        shutil.rmtree(out)
     ms = MissionSettings(
         world=world,
         robots=s.robots,
@@ -911,13 +919,20 @@ def _queue_slam(
         cfg = _SlamConfig(run_.key, particles, hz)
         log_ = slog if hz >= run_.lidar_hz else _throttled(slog, hz)
         slam_logs[cfg] = log_
-        n_scans = sum(r.n_scans for r in log_.robots.values())
         for rid in log_.robot_ids:
             sched.push(
-                (1.0, -particles * n_scans),
+                (1.0, -particles * _filter_steps(log_.robots[rid])),
                 sched.thread(_slam_robot, s, log_, cfg, rid, converter),
                 ("slam", cfg, rid),
             )
+
+
+def _filter_steps(rl: RobotLog) -> float:
+    """About how many scans rbpf-slam will run its filter on: one per 0.5 m travelled (its
+    localize distance), at most one per scan. Orders the SLAM jobs, costliest first."""
+    xy = rl.scan_odom_pose[:, :2]
+    travelled = float(np.hypot(*np.diff(xy, axis=0).T).sum()) if rl.n_scans > 1 else 0.0
+    return min(float(rl.n_scans), travelled / SlamSettings().localize_lin_m + 1.0)
 
 
 def _method_order(s: EvalSettings) -> Callable[[MethodResult], tuple[Any, ...]]:
@@ -1483,8 +1498,6 @@ def write_report(
 def publish(results_md: Path, docs_dir: Path) -> Path:
     """Copy RESULTS.md and its figures into ``docs_dir`` (``docs/RESULTS.md``,
     ``docs/results/figures/``), rewriting the figure links; returns the new RESULTS.md."""
-    import shutil
-
     fig_src = results_md.parent / "figures"
     fig_dst = docs_dir / "results" / "figures"
     fig_dst.mkdir(parents=True, exist_ok=True)

@@ -87,10 +87,11 @@ class SlamSettings(BaseModel):
     resampling at ESS < 0.5·N; a 0.05 m grid like teamd's; the likelihood-field sensor model of
     the shipped ``gridmapping_optimal_sampling.ini`` with its range cut to the LiDAR's 3.5 m.
     Scans are processed the way GMapping does, only after the robot moved: the PF runs and a
-    scan is inserted every 0.5 m or 25° of odometry (``localizeLinDistance`` /
-    ``insertionLinDistance``, as in the shipped ``gridmapping_intel.ini``; GMapping's common
-    ``linearUpdate 0.5`` / ``angularUpdate 0.436``). A standing robot's scans, 3/4 of a TDMA
-    mission, cost rbpf-slam a few µs each and change nothing.
+    scan is inserted every 1.0 m or 0.5 rad (28.65°) of odometry (``localizeLinDistance`` /
+    ``insertionLinDistance``), GMapping's own defaults (``linearUpdate`` / ``angularUpdate``
+    of the ROS node the paper's baseline ran; MRPT's shipped ``gridmapping_optimal_sampling.ini``
+    uses 1.0 m / 40°). A standing robot's scans, 3/4 of a TDMA mission, cost rbpf-slam a few
+    µs each and change nothing.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -100,10 +101,10 @@ class SlamSettings(BaseModel):
     resampling: Literal[0, 1, 2, 3] = 0
     ess_threshold: float = Field(0.5, gt=0, le=1)
     resolution_m: float = Field(0.05, gt=0)
-    localize_lin_m: float = Field(0.5, ge=0)
-    localize_ang_deg: float = Field(25.0, ge=0)
-    insert_lin_m: float = Field(0.5, ge=0)
-    insert_ang_deg: float = Field(25.0, ge=0)
+    localize_lin_m: float = Field(1.0, ge=0)
+    localize_ang_deg: float = Field(28.65, ge=0)
+    insert_lin_m: float = Field(1.0, ge=0)
+    insert_ang_deg: float = Field(28.65, ge=0)
     max_range_m: float = Field(3.5, gt=0)
     lf_std_hit_m: float = Field(0.20, gt=0)
     lf_decimation: int = Field(5, ge=1)
