@@ -1947,7 +1947,9 @@ class _Fusion:
             S[np.diag_indices(m)] += Rv
             K = cast(FloatArray, np.linalg.solve(S, PH.T).T)
             x_new = x0 + K @ (r - dist - Hx @ (x0 - x))
-            done = float(np.hypot(*(x_new[:2] - x[:2]))) < 1e-6
+            # relinearise only after a large step: δ at range r moves the linearisation error by
+            # ~δ²/2r, under 2 mm for 5 cm at 1 m
+            done = float(np.hypot(*(x_new[:2] - x[:2]))) < 0.05
             x = x_new
             if done:
                 break

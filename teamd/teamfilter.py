@@ -37,6 +37,9 @@ FloatArray = npt.NDArray[np.float64]
 
 STATE = 5
 _ITERATIONS = 3
+# relinearise only after a correction this large: a step δ at range r moves the linearisation
+# error by ~δ²/2r, under 2 mm for 5 cm at 1 m, against a 3 cm range σ
+_RELINEARISE_M = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,7 +232,7 @@ class TeamFilter:
             if consider_peers:
                 K[mask_other(i, x.size)] = 0.0
             x_new = x0 + K @ (r - d - Hs @ (x0[nz] - x[nz]))
-            done = float(np.max(np.abs(x_new[nz] - x[nz]))) < 1e-6
+            done = float(np.max(np.abs(x_new[nz] - x[nz]))) < _RELINEARISE_M
             x = x_new
             if done:
                 break

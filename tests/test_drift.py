@@ -22,6 +22,9 @@ from teamd.sim.leapfrog import (
     run_leapfrog,
 )
 
+# six 20 m traverses in the module fixture: ~70 s on a loaded 2-core machine, more under load
+pytestmark = pytest.mark.timeout(900)
+
 INIT_COV = np.diag([0.01**2, 0.01**2, math.radians(0.1) ** 2])
 
 
