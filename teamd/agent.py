@@ -400,24 +400,36 @@ class Agent:
 
     # -- the joint team filter (estimator "team") -------------------------------------------------
     async def _team_receive(self) -> None:
-        """Adopt the newest joint state another robot published at the end of its window."""
         async for msg in self._valid_messages(self.keys.all_team_states(), Overflow.LATEST_PER_KEY):
-            if not isinstance(msg, TeamStateMsg) or msg.robot == self.id or msg.t <= self._team_t:
-                continue
-            n = len(msg.mean)
-            try:
-                cov = np.frombuffer(msg.cov, dtype="<f8").reshape(n, n)
-                f = TeamFilter.from_state(msg.ids, msg.mean, cov, self.localizer.odom_noise)
-            except (GeometryError, ValueError) as exc:
-                self.counters.team_states_bad += 1
-                log.warning("robot %d: team state from %d dropped: %s", self.id, msg.robot, exc)
-                continue
-            if self._team_me is not None:
-                continue  # this robot's own window: its state is the newest
-            self.team, self._team_t = f, msg.t
-            self.counters.team_states_adopted += 1
-            if self.id in f and not self.moving:
-                self._take_team_pose(self.clock.now())
+            if isinstance(msg, TeamStateMsg):
+                self.adopt_team_state(msg)
+
+    def adopt_team_state(self, msg: TeamStateMsg) -> bool:
+        """Adopt the newest joint state another robot published at the end of its window;
+        a bad one (non-finite or asymmetric covariance, robots outside the configured team)
+        is counted in ``team_states_bad`` and dropped. True when adopted."""
+        if msg.robot == self.id or msg.t <= self._team_t:
+            return False
+        if self.config.team_members and not set(msg.ids) <= self._expected:
+            self.counters.team_states_bad += 1
+            log.warning("robot %d: team state from %d names robots outside the team %s",
+                        self.id, msg.robot, sorted(self._expected))  # fmt: skip
+            return False
+        n = len(msg.mean)
+        try:
+            cov = np.frombuffer(msg.cov, dtype="<f8").reshape(n, n)
+            f = TeamFilter.from_state(msg.ids, msg.mean, cov, self.localizer.odom_noise)
+        except (GeometryError, ValueError) as exc:
+            self.counters.team_states_bad += 1
+            log.warning("robot %d: team state from %d dropped: %s", self.id, msg.robot, exc)
+            return False
+        if self._team_me is not None:
+            return False  # this robot's own window: its state is the newest
+        self.team, self._team_t = f, msg.t
+        self.counters.team_states_adopted += 1
+        if self.id in f and not self.moving:
+            self._take_team_pose(self.clock.now())
+        return True
 
     def _take_team_pose(self, stamp_s: float) -> None:
         assert self.team is not None

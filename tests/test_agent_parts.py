@@ -189,3 +189,51 @@ def test_agent_resumes_its_map_and_versions_after_a_restart(tmp_path) -> None:  
     k0 = next(iter(g.tiles))
     agent.grid.integrate_scan((0.5, 0.0, 0.0), np.full(360, 1.0), angles, max_range=3.5)
     assert agent.grid.version(k0) > g.version(k0)
+
+
+def _team_agent(robot: int = 1):  # type: ignore[no-untyped-def]
+    from typing import Any, cast
+
+    from teamd.agent import Agent, AgentDevices
+    from teamd.config import AgentConfig
+    from teamd.sim.simulation import Simulation
+    from teamd.sim.world import load_world
+    from teamd.tdma_clock import ManualClock
+
+    cfg = AgentConfig(robot_id=robot, initial_pose=(1.0, 0.6, 0.0), estimator="team",
+                      team_members=(0, 1, 2, 3))  # fmt: skip
+    sim = Simulation(load_world("corridor"), n_robots=2)
+    none = cast(Any, None)  # the constructor only stores the session
+    return Agent(cfg, AgentDevices(sim.radio(1), sim.lidar(1), sim.base(1)), none, ManualClock())
+
+
+def _state_msg(t: float, ids: tuple[int, ...] = (0, 1, 2, 3), robot: int = 0, **kw: object):  # type: ignore[no-untyped-def]
+    from teamd.teamfilter import TeamFilter
+    from teamd.wire import TeamStateMsg
+
+    f = TeamFilter({r: (float(r), 0.5, 0.1) for r in ids},
+                   {r: np.diag([1e-4, 4e-4, 1e-5]) for r in ids})  # fmt: skip
+    ids_, mean, cov = f.state()
+    fields = {"robot": robot, "t": t, "ids": ids_, "mean": tuple(mean),
+              "cov": cov.astype("<f8").tobytes(), **kw}  # fmt: skip
+    return TeamStateMsg(**fields)  # type: ignore[arg-type]
+
+
+def test_agent_adopts_the_newest_team_state_and_counts_bad_ones() -> None:
+    agent = _team_agent()
+    assert agent.adopt_team_state(_state_msg(10.0))
+    # its own pose follows its block of the joint state
+    assert (agent.pose.x_m, agent.pose.y_m, agent.pose.theta_rad) == pytest.approx((1, 0.5, 0.1))
+    assert agent.pose.covariance[1, 1] == pytest.approx(4e-4)
+    assert not agent.adopt_team_state(_state_msg(9.0))  # older: ignored, not counted
+    nan_cov = np.eye(20)
+    nan_cov[3, 3] = math.nan
+    bad = _state_msg(11.0, cov=nan_cov.astype("<f8").tobytes())
+    assert not agent.adopt_team_state(bad)
+    asym = np.eye(20)
+    asym[0, 1] = 0.5
+    assert not agent.adopt_team_state(_state_msg(12.0, cov=asym.astype("<f8").tobytes()))
+    assert not agent.adopt_team_state(_state_msg(13.0, ids=(0, 1, 2, 9)))  # robot 9: not ours
+    c = agent.counters
+    assert (c.team_states_adopted, c.team_states_bad) == (1, 3)
+    assert agent.adopt_team_state(_state_msg(14.0))  # a good one still gets through
