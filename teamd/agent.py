@@ -353,6 +353,7 @@ class Agent:
             "range_bias_applied": self.bias is not None,
             "counters": dict(self.counters.__dict__),
             "drops": self.drops.as_dict(),
+            "team_filter": {} if self.team is None else dict(self.team.counters),
         }
 
     # -- the daemon ---------------------------------------------------------------------------

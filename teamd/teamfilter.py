@@ -97,7 +97,9 @@ class TeamFilter:
             self.P[i : i + 3, i : i + 3] = 0.5 * (c + c.T)
             self.P[i + 3, i + 3] = self.noise.gyro_bias_sigma_radps**2
             self.P[i + 4, i + 4] = self.noise.scale_sigma**2
-        self.counters = {"predictions": 0, "zupts": 0, "rounds": 0, "used": 0, "gated": 0}
+        self.counters = dict.fromkeys(
+            ("predictions", "zupts", "rounds", "used", "gated", "dropped"), 0
+        )
 
     # -- state ---------------------------------------------------------------------------------
 
@@ -200,6 +202,7 @@ class TeamFilter:
         ok &= np.array([p in self._slot and p != rid for p in peers], dtype=bool)
         self.counters["rounds"] += 1
         idx = np.flatnonzero(ok)
+        self.counters["dropped"] += int(k - idx.size)
         if idx.size == 0:
             return RoundResult(0, 0)
         cols = np.array([self._base(int(peers[int(j)])) for j in idx])

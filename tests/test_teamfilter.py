@@ -122,6 +122,7 @@ def test_bad_rows_are_dropped_and_unknown_robots_named() -> None:
     f = _square()
     res = f.update_ranges(3, [0, 1, 7], [math.nan, -1.0, 2.0], [0.03] * 3)
     assert (res.used, res.gated) == (0, 0)
+    assert f.counters["dropped"] == 3
     assert np.isfinite(f.x).all()
     with pytest.raises(GeometryError, match="robot 9"):
         f.pose(9)
