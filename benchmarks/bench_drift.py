@@ -78,10 +78,12 @@ def bench_team_filter() -> None:
         truth = np.array(poses[me][:2])
         r = np.array([np.hypot(*(truth - np.array(poses[p][:2]))) for p in peers])
 
-        def fix(f: TeamFilter = f, r: np.ndarray = r, peers: list[int] = peers) -> None:
+        def fix(
+            f: TeamFilter = f, r: np.ndarray = r, peers: list[int] = peers, me: int = me
+        ) -> None:
             f.update_ranges(me, peers, r + rng.normal(0, 0.03, 3), np.full(3, 0.0316))
 
-        def drive(f: TeamFilter = f) -> None:
+        def drive(f: TeamFilter = f, me: int = me) -> None:
             f.predict(me, 0.011, 0.0, 0.001, 0.05)
 
         def stand(f: TeamFilter = f) -> None:

@@ -107,10 +107,13 @@ def test_missing_mrpt_is_explained() -> None:
 
 
 @pytest.mark.mrpt
-def test_rbpf_slam_on_a_simulated_log_tracks_the_robot(tmp_path: Path) -> None:
+def test_rbpf_slam_on_a_simulated_log_tracks_the_robot(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     reason = mrpt_missing()
     if reason is not None:
         pytest.skip(reason)
+    monkeypatch.chdir(tmp_path)  # relative paths below: rbpf-slam runs in its own work dir
     world = load_world("ymaze", n_robots=1)
     slog = run_standalone(world, seed=2, duration_s=40.0, mode="concurrent")
     rl = slog.robots[slog.robot_ids[0]]
@@ -121,7 +124,7 @@ def test_rbpf_slam_on_a_simulated_log_tracks_the_robot(tmp_path: Path) -> None:
     # the grid) shortens the path in this corridor-like stem, which is the baseline's own
     # behaviour, not something this test can bound.
     settings = SlamSettings(particles=3, pf_algorithm=3)
-    res = run_rbpf_slam(carmen, tmp_path / "w", settings, converter, robot_id=0)
+    res = run_rbpf_slam(carmen.relative_to(tmp_path), Path("w"), settings, converter, robot_id=0)
     assert res.n_steps == rl.n_scans  # one rawlog step per scan
     assert res.inserted[0]
     assert res.inserted.sum() >= 2

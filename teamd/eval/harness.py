@@ -86,6 +86,9 @@ Mode = Literal["tdma", "concurrent"]
 UWB_SIGMA_M = 0.10
 UWB_SAMPLES = 10
 CRLB_MIN_ANCHORS = 3
+# Instants whose geometry gives a usable fix at all: GDOP ≤ 10 (the usual "moderate" limit).
+# Near-collinear anchors make the bound explode (baselines.md §6.2) and its RMS meaningless.
+CRLB_MAX_GDOP = 10.0
 LOC_BIN_S = 10.0
 CRLB_BIN_S = 60.0
 REFERENCE_ESTIMATOR: Estimator = "ekf"
@@ -473,6 +476,7 @@ def _crlb(world: World, traj: dict[int, FloatArray]) -> dict[str, Any]:
         anchors = np.transpose(true[others], (1, 0, 2))  # (n, k, 2)
         los = np.stack([world.line_of_sight_many(P, true[j]) for j in others], axis=1)  # (n, k)
         bound, valid = em.crlb_series(P, anchors, los, sigma, CRLB_MIN_ANCHORS)
+        valid &= bound <= CRLB_MAX_GDOP * sigma
         # The same with each anchor's own position error (known here from the truth) as
         # extra range noise: an isotropic error of e m moves a range by e/√2 m rms. TEAM's
         # anchors are robots placed by earlier fixes, so this is what a fix could reach.
@@ -865,7 +869,8 @@ def run(s: EvalSettings) -> Path:
                     res = fut.result()
                 except MrptError as exc:
                     log.error("rbpf-slam %s robot %d: %s", cfg.name, rid, exc)
-                    skipped.append(f"{cfg.name} robot {rid}: {exc}")
+                    first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                    skipped.append(f"{cfg.name} robot {rid}: {first[:300]}")
                     slam_done.setdefault(cfg, {})[rid] = None
                 else:
                     slam_done.setdefault(cfg, {})[rid] = res
@@ -1431,7 +1436,8 @@ def write_report(
                               c.get("ratio_with_anchor_errors")))  # fmt: skip
     md += _table(
         ["world", "mode", "LiDAR Hz", "method", "RMSE m", "bound m", "ratio",
-         "60 s bins ≤ 1.5×", "time with ≥ 3 LOS anchors", "bound with anchor errors m",
+         "60 s bins ≤ 1.5×", "time with ≥ 3 LOS anchors, GDOP ≤ 10",
+         "bound with anchor errors m",
          "ratio to it"],
         crlb_rows,
     )  # fmt: skip
@@ -1439,11 +1445,13 @@ def write_report(
         "",
         f"Bound: √tr((HᵀR⁻¹H)⁻¹) from the true positions of the robots in line of sight, σ = "
         f"{UWB_SIGMA_M:g} m / √{UWB_SAMPLES} per averaged range (baselines.md §6.2), the "
-        "target's definition. It assumes the anchors' positions exact; TEAM's anchors are "
-        "robots placed by their own earlier fixes. *Bound with anchor errors*: the same with "
-        "each anchor's actual position error e (from the truth) added as range noise, "
-        "σ² + e²/2 (an isotropic error projected on the line of sight): what a fix from those "
-        "anchors could reach.",
+        f"target's definition, at the pose samples with ≥ {CRLB_MIN_ANCHORS} such anchors and "
+        f"GDOP ≤ {CRLB_MAX_GDOP:g} (near-collinear anchors, e.g. robots lined up in a corridor, "
+        "give bounds of metres that would swamp the RMS). It assumes the anchors' positions "
+        "exact; TEAM's anchors are robots placed by their own earlier fixes. *Bound with anchor "
+        "errors*: the same with each anchor's actual position error e (from the truth) added "
+        "as range noise, σ² + e²/2 (an isotropic error projected on the line of sight): what "
+        "a fix from those anchors could reach.",
         "",
         "## Agents' scan handling (TEAM runs)",
         "",

@@ -272,6 +272,9 @@ def run_rbpf_slam(
 ) -> SlamResult:
     """Convert ``carmen_log`` and run rbpf-slam on it in ``work_dir`` (created, reused)."""
     _require_mrpt()
+    # rbpf-slam runs in work_dir: every path it is given must be absolute.
+    work_dir = work_dir.resolve()
+    carmen_log, converter = carmen_log.resolve(), converter.resolve()
     work_dir.mkdir(parents=True, exist_ok=True)
     obs_rawlog = work_dir / "obs.rawlog"
     sf_rawlog = work_dir / "sf.rawlog"
