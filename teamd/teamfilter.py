@@ -40,6 +40,7 @@ _ITERATIONS = 3
 # relinearise only after a correction this large: a step δ at range r moves the linearisation
 # error by ~δ²/2r, under 2 mm for 5 cm at 1 m, against a 3 cm range σ
 _RELINEARISE_M = 0.05
+_XY = np.arange(2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,11 +195,15 @@ class TeamFilter:
         k = r.shape[0]
         if s.shape != (k,) or len(peers) != k:
             raise GeometryError(f"peers, ranges_m and sigmas_m must have one entry each ({k})")
-        off = np.zeros((k, 2)) if offsets_xy is None else np.asarray(offsets_xy, np.float64)
-        if off.shape != (k, 2):
-            raise GeometryError(f"offsets_xy must be ({k}, 2), got {off.shape}")
         i = self._base(rid)
-        ok = np.isfinite(r) & (r >= 0) & np.isfinite(s) & (s > 0) & np.isfinite(off).all(1)
+        ok = np.isfinite(r) & (r >= 0) & np.isfinite(s) & (s > 0)
+        if offsets_xy is None:
+            off = np.zeros((k, 2))
+        else:
+            off = np.asarray(offsets_xy, np.float64)
+            if off.shape != (k, 2):
+                raise GeometryError(f"offsets_xy must be ({k}, 2), got {off.shape}")
+            ok &= np.isfinite(off).all(1)
         ok &= np.array([p in self._slot and p != rid for p in peers], dtype=bool)
         self.counters["rounds"] += 1
         idx = np.flatnonzero(ok)
@@ -207,34 +212,41 @@ class TeamFilter:
             return RoundResult(0, 0)
         cols = np.array([self._base(int(peers[int(j)])) for j in idx])
         r, var, off = r[idx], s[idx] ** 2, off[idx]
+        x0 = self.x.copy()
         # H is non-zero only in the mover's and the peers' (x, y) columns: work on those
-        nz = np.concatenate(([i, i + 1], (cols[:, None] + np.arange(2)).ravel()))
-        Hs, d = self._jacobian(self.x, i, cols, off)
+        nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
         Pnz = self.P[:, nz]
-        S_diag = np.einsum("kq,qp,kp->k", Hs, Pnz[nz], Hs) + var
+        Hs, d = self._jacobian(x0, i, cols, off)
+        PH = Pnz @ Hs.T
+        S = Hs @ PH[nz]
+        S[np.diag_indices(r.size)] += var
         # gate each range on its own innovation at the prediction
-        keep = (r - d) ** 2 / S_diag <= self.gate_chi2
+        keep = (r - d) ** 2 <= self.gate_chi2 * np.diag(S)
         gated = int(idx.size - keep.sum())
         self.counters["gated"] += gated
-        if not keep.any():
+        if gated == idx.size:
             return RoundResult(0, gated)
-        if not keep.all():
+        if gated:
             cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
-            nz = np.concatenate(([i, i + 1], (cols[:, None] + np.arange(2)).ravel()))
+            nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
             Pnz = self.P[:, nz]
-        x0 = self.x.copy()
-        x = x0
-        m = r.size
-        K = PH = np.zeros((x.size, m))
-        for _ in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
-            Hs, d = self._jacobian(x, i, cols, off)
+            Hs, d = self._jacobian(x0, i, cols, off)
             PH = Pnz @ Hs.T
             S = Hs @ PH[nz]
-            S[np.diag_indices(m)] += var
+            S[np.diag_indices(r.size)] += var
+        m = r.size
+        x = x0
+        for it in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
+            if it:
+                Hs, d = self._jacobian(x, i, cols, off)
+                PH = Pnz @ Hs.T
+                S = Hs @ PH[nz]
+                S[np.diag_indices(m)] += var
             K = np.linalg.solve(S, PH.T).T
             if consider_peers:
                 K[mask_other(i, x.size)] = 0.0
-            x_new = x0 + K @ (r - d - Hs @ (x0[nz] - x[nz]))
+            step = K @ (r - d - Hs @ (x0[nz] - x[nz]))
+            x_new = x0 + step
             done = float(np.max(np.abs(x_new[nz] - x[nz]))) < _RELINEARISE_M
             x = x_new
             if done:
@@ -247,7 +259,7 @@ class TeamFilter:
             P = IKH @ self.P @ IKH.T + (K * var) @ K.T
         else:
             P = self.P - K @ PH.T  # optimal gain: P − K S Kᵀ = P − K (P Hᵀ)ᵀ
-        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+        if not (np.isfinite(step).all() and np.isfinite(P).all()):
             return RoundResult(0, gated)
         self.x, self.P = x, 0.5 * (P + P.T)
         self._wrap()
@@ -259,15 +271,16 @@ class TeamFilter:
     ) -> tuple[FloatArray, FloatArray]:
         """Ranges predicted at ``x`` and their Jacobian on the columns (mover x, y, then each
         peer's x, y): (m, 2 + 2m)."""
-        D = x[i : i + 2][None, :] - x[cols[:, None] + np.arange(2)] - off
+        D = x[i : i + 2] - x[cols[:, None] + _XY] - off
         d = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
         U = D / d[:, None]
         m = cols.size
         Hs = np.zeros((m, 2 + 2 * m))
         Hs[:, :2] = U
-        rows = np.arange(m)
-        Hs[rows, 2 + 2 * rows] = -U[:, 0]
-        Hs[rows, 3 + 2 * rows] = -U[:, 1]
+        # peer j's (x, y) in row j, columns 2 + 2j and 3 + 2j (flat indices of contiguous Hs)
+        j = np.arange(m)
+        at = (j * (2 + 2 * m) + 2 + 2 * j)[:, None] + _XY
+        Hs.reshape(-1)[at.ravel()] = -U.ravel()
         return Hs, d
 
     # -- hand-over -------------------------------------------------------------------------------
