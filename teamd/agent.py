@@ -426,6 +426,8 @@ class Agent:
             return False
         if self._team_me is not None:
             return False  # this robot's own window: its state is the newest
+        if self.team is not None:
+            f.counters = self.team.counters  # cumulative over the states this robot held
         self.team, self._team_t = f, msg.t
         self.counters.team_states_adopted += 1
         if self.id in f and not self.moving:
@@ -466,7 +468,10 @@ class Agent:
                     covs[rid] = np.array(
                         [[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]]
                     )
+            counters = None if f is None else f.counters
             f = TeamFilter(poses, covs, self.localizer.odom_noise)
+            if counters is not None:
+                f.counters = counters
             self.team = f
             self.counters.team_rebuilds += 1
         f.set_systematic(self.id, *self.localizer.systematic())

@@ -237,3 +237,7 @@ def test_agent_adopts_the_newest_team_state_and_counts_bad_ones() -> None:
     c = agent.counters
     assert (c.team_states_adopted, c.team_states_bad) == (1, 3)
     assert agent.adopt_team_state(_state_msg(14.0))  # a good one still gets through
+    assert agent.team is not None
+    agent.team.update_ranges(1, [0, 2], [1.2, 1.2], [0.03, 0.03])
+    assert agent.adopt_team_state(_state_msg(15.0))
+    assert agent.team.counters["rounds"] == 1  # the filter's counters survive adoption
