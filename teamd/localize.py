@@ -232,8 +232,12 @@ def _check_distinct(p: _Problem, idx: Sequence[int]) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+def wrap_angle(a_rad: float) -> float:
+    """``a_rad`` wrapped to [-π, π)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+_wrap = wrap_angle
 
 
 def _chi2_quantile(dof: int, z: float = _Z99) -> float:
@@ -1627,6 +1631,49 @@ def odom_displacement(
     return c * ddx - s * ddy, s * ddx + c * ddy
 
 
+def odometry_increment(
+    odom_from: Sequence[float], odom_to: Sequence[float]
+) -> tuple[float, float, float]:
+    """The SE(2) motion from odometry pose ``odom_from`` to ``odom_to``, in the frame of the
+    first (the ``RangesMsg.odom_increment`` convention)."""
+    c, s = math.cos(odom_from[2]), math.sin(odom_from[2])
+    dx, dy = odom_to[0] - odom_from[0], odom_to[1] - odom_from[1]
+    return (c * dx + s * dy, -s * dx + c * dy, _wrap(odom_to[2] - odom_from[2]))
+
+
+class OdometryLatch:
+    """Successive raw odometry poses as increments, for a filter's ``predict``.
+
+    :meth:`step` gives (dx_m, dy_m, dtheta_rad, dt_s) since the previous pose, in the previous
+    pose's frame; None for the first pose (it latches), a non-finite one (counted in
+    ``counters["odom_rejected"]``) or a jump beyond ``max_step_m`` (a wheel-odometry reset or
+    glitch: counted in ``counters["odom_jumps"]`` and relatched)."""
+
+    def __init__(self, max_step_m: float) -> None:
+        self.max_step_m = max_step_m
+        self.pose: tuple[float, float, float] | None = None
+        self._t: float | None = None
+
+    def step(
+        self, odom: Sequence[float], stamp_s: float, counters: dict[str, int]
+    ) -> tuple[float, float, float, float] | None:
+        o = tuple(float(v) for v in odom)
+        if len(o) != 3 or not all(math.isfinite(v) for v in o) or not math.isfinite(stamp_s):
+            counters["odom_rejected"] += 1
+            return None
+        prev, prev_t = self.pose, self._t
+        self.pose, self._t = (o[0], o[1], o[2]), float(stamp_s)
+        if prev is None or prev_t is None:
+            return None
+        dxr, dyr, dth = odometry_increment(prev, o)
+        dist = math.hypot(dxr, dyr)
+        if dist > self.max_step_m:
+            counters["odom_jumps"] += 1
+            log.warning("odometry jumped %.2f m in one step; relatched", dist)
+            return None
+        return dxr, dyr, dth, max(float(stamp_s) - prev_t, 0.0)
+
+
 def burst_sigma(spread_m: float, n: int, sigma_m: float = DEFAULT_SIGMA_M) -> float:
     """The standard error of a burst's mean range: the larger of the samples' spread and the
     radio's own per-sample σ, over √n.
@@ -1773,11 +1820,6 @@ class _HeadingRef:
     xy: tuple[float, float]
     var_xy: float
     odom: tuple[float, float, float]
-
-
-def wrap_angle(a_rad: float) -> float:
-    """``a_rad`` wrapped to [-π, π)."""
-    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def motion_step(
@@ -2031,8 +2073,7 @@ class Localizer:
         self.gate_chi2 = gate_chi2
         self.ekf_partial = ekf_partial
         self.counters: dict[str, int] = _counters()
-        self._odom: tuple[float, float, float] | None = None
-        self._odom_t: float | None = None
+        self._latch = OdometryLatch(max_odom_step_m)
         # dead-reckoned motion since the last stop, in that stop's frame (the smoother's edge)
         self._rel = np.zeros(3)
         self._rel_P = np.zeros((3, 3))
@@ -2111,28 +2152,14 @@ class Localizer:
 
     def predict(self, odom: tuple[float, float, float], stamp_s: float) -> PoseEstimate:
         """Apply the odometry increment since the previous call (the first call latches)."""
-        o = tuple(float(v) for v in odom)
-        if len(o) != 3 or not all(math.isfinite(v) for v in o) or not math.isfinite(stamp_s):
-            self.counters["odom_rejected"] += 1
+        jumps = self.counters["odom_jumps"]
+        inc = self._latch.step(odom, stamp_s, self.counters)
+        if inc is None:
+            if self.counters["odom_jumps"] != jumps:
+                self._href = None  # the heading chord spans the jump
             return self._pose
-        o3 = (o[0], o[1], o[2])
-        prev, prev_t = self._odom, self._odom_t
-        self._odom, self._odom_t = o3, float(stamp_s)
-        if prev is None or prev_t is None:
-            return self._pose
-        c, s = math.cos(prev[2]), math.sin(prev[2])
-        ddx, ddy = o3[0] - prev[0], o3[1] - prev[1]
-        dxr = c * ddx + s * ddy
-        dyr = -s * ddx + c * ddy
-        dth = _wrap(o3[2] - prev[2])
-        dt = max(float(stamp_s) - prev_t, 0.0)
+        dxr, dyr, dth, dt = inc
         dist = math.hypot(dxr, dyr)
-        if dist > self.max_odom_step_m:
-            self.counters["odom_jumps"] += 1  # wheel odometry reset or glitch: relatch
-            log.warning("odometry jumped %.2f m in one step; relatched", dist)
-            if self._href is not None:
-                self._href = None
-            return self._pose
         self.counters["predictions"] += 1
         self._accumulate(dxr, dyr, dth, dt, dist)
         if self._fusion is not None:
@@ -2292,9 +2319,10 @@ class Localizer:
 
     def _correct_heading(self, xy: FloatArray, var_xy: float, moving: bool) -> None:
         """θ from the chord between fixes against the odometry chord over the same stretch."""
-        if self._odom is None:
+        odom = self._latch.pose
+        if odom is None:
             return
-        new = _HeadingRef((float(xy[0]), float(xy[1])), var_xy, self._odom)
+        new = _HeadingRef((float(xy[0]), float(xy[1])), var_xy, odom)
         ref = self._href
         if ref is None or not moving:
             self._href = new
@@ -2393,6 +2421,7 @@ __all__ = [
     "Fix",
     "Localizer",
     "OdomNoise",
+    "OdometryLatch",
     "PoseEstimate",
     "RangeBias",
     "anchor_at_instant",
@@ -2404,6 +2433,7 @@ __all__ = [
     "initial_frame",
     "motion_step",
     "odom_displacement",
+    "odometry_increment",
     "select_anchors",
     "trilaterate",
     "trilaterate_batch",

@@ -34,7 +34,6 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +43,7 @@ from scipy import sparse
 from scipy.optimize import least_squares
 
 from teamd.errors import GeometryError
+from teamd.localize import odometry_increment
 
 log = logging.getLogger(__name__)
 
@@ -107,16 +107,6 @@ class _Node:
     x: FloatArray  # current estimate (3,)
     cov: FloatArray  # covariance of the current estimate (3, 3)
     peers: dict[int, int] = field(default_factory=dict)  # peer robot -> node id ranged to
-
-
-def odometry_increment(
-    odom_from: Sequence[float], odom_to: Sequence[float]
-) -> tuple[float, float, float]:
-    """The SE(2) motion from odometry pose ``odom_from`` to ``odom_to``, in the frame of the
-    first (the ``RangesMsg.odom_increment`` convention)."""
-    c, s = math.cos(odom_from[2]), math.sin(odom_from[2])
-    dx, dy = odom_to[0] - odom_from[0], odom_to[1] - odom_from[1]
-    return (c * dx + s * dy, -s * dx + c * dy, _wrap(odom_to[2] - odom_from[2]))
 
 
 def _inv_chol(cov: FloatArray, floor: float) -> FloatArray:

@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from teamd.errors import ConfigError, GeometryError
-from teamd.localize import OdomNoise, PoseEstimate, motion_step, wrap_angle
+from teamd.localize import OdometryLatch, OdomNoise, PoseEstimate, motion_step, wrap_angle
 
 __all__ = ["STATE", "TeamFilter"]
 
@@ -213,13 +213,7 @@ class TeamFilter:
         cols = np.array([self._base(int(peers[int(j)])) for j in idx])
         r, var, off = r[idx], s[idx] ** 2, off[idx]
         x0 = self.x.copy()
-        # H is non-zero only in the mover's and the peers' (x, y) columns: work on those
-        nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
-        Pnz = self.P[:, nz]
-        Hs, d = self._jacobian(x0, i, cols, off)
-        PH = Pnz @ Hs.T
-        S = Hs @ PH[nz]
-        S[np.diag_indices(r.size)] += var
+        nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var)
         # gate each range on its own innovation at the prediction
         keep = (r - d) ** 2 <= self.gate_chi2 * np.diag(S)
         gated = int(idx.size - keep.sum())
@@ -228,20 +222,12 @@ class TeamFilter:
             return RoundResult(0, gated)
         if gated:
             cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
-            nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
-            Pnz = self.P[:, nz]
-            Hs, d = self._jacobian(x0, i, cols, off)
-            PH = Pnz @ Hs.T
-            S = Hs @ PH[nz]
-            S[np.diag_indices(r.size)] += var
+            nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var)
         m = r.size
         x = x0
         for it in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
             if it:
-                Hs, d = self._jacobian(x, i, cols, off)
-                PH = Pnz @ Hs.T
-                S = Hs @ PH[nz]
-                S[np.diag_indices(m)] += var
+                nz, Hs, d, PH, S = self._linearise(x, i, cols, off, var)
             K = np.linalg.solve(S, PH.T).T
             if consider_peers:
                 K[mask_other(i, x.size)] = 0.0
@@ -265,6 +251,19 @@ class TeamFilter:
         self._wrap()
         self.counters["used"] += m
         return RoundResult(m, gated)
+
+    def _linearise(
+        self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray, var: FloatArray
+    ) -> tuple[npt.NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The round linearised at ``x``: the state columns H touches (``nz``: the mover's and
+        the peers' x, y), H on them, the predicted ranges, P Hᵀ and the innovation covariance
+        S = H P Hᵀ + R."""
+        nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
+        Hs, d = self._jacobian(x, i, cols, off)
+        PH = self.P[:, nz] @ Hs.T
+        S = Hs @ PH[nz]
+        S[np.diag_indices(cols.size)] += var
+        return nz, Hs, d, PH, S
 
     def _jacobian(
         self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray
@@ -358,9 +357,7 @@ class TeamMember:
             raise ConfigError(f"robot {robot_id} is not in the team filter {team.ids}")
         self.team = team
         self.robot_id = robot_id
-        self.max_odom_step_m = max_odom_step_m
-        self._odom: tuple[float, float, float] | None = None
-        self._odom_t: float | None = None
+        self._latch = OdometryLatch(max_odom_step_m)
         self._stamp = 0.0
         self._n_anchors = 0
         self.counters = {"odom_rejected": 0, "odom_jumps": 0}
@@ -371,23 +368,12 @@ class TeamMember:
 
     def predict(self, odom: tuple[float, float, float], stamp_s: float) -> PoseEstimate:
         """Apply the odometry increment since the previous call (the first call latches)."""
-        o = tuple(float(v) for v in odom)
-        if len(o) != 3 or not all(math.isfinite(v) for v in o) or not math.isfinite(stamp_s):
-            self.counters["odom_rejected"] += 1
-            return self.pose
-        prev, prev_t = self._odom, self._odom_t
-        self._odom, self._odom_t = (o[0], o[1], o[2]), float(stamp_s)
-        self._stamp = float(stamp_s)
-        if prev is None or prev_t is None:
-            return self.pose
-        c, s = math.cos(prev[2]), math.sin(prev[2])
-        ddx, ddy = o[0] - prev[0], o[1] - prev[1]
-        dxr, dyr = c * ddx + s * ddy, -s * ddx + c * ddy
-        if math.hypot(dxr, dyr) > self.max_odom_step_m:
-            self.counters["odom_jumps"] += 1
-            return self.pose
-        dth = wrap_angle(o[2] - prev[2])
-        self.team.predict(self.robot_id, dxr, dyr, dth, max(float(stamp_s) - prev_t, 0.0))
+        rejected = self.counters["odom_rejected"]
+        inc = self._latch.step(odom, stamp_s, self.counters)
+        if self.counters["odom_rejected"] == rejected:
+            self._stamp = float(stamp_s)
+        if inc is not None:
+            self.team.predict(self.robot_id, *inc)
         return self.pose
 
     def update_peers(

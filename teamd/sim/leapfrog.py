@@ -346,8 +346,8 @@ class _Harness:
             self.loc = {r.robot_id: TeamMember(self.team, r.robot_id) for r in starts}
         else:
             self.loc = {r.robot_id: mk(r.robot_id, (r.x_m, r.y_m, r.theta_rad)) for r in starts}
-        for loc in self.loc.values():
-            loc.predict(self._odom(self._id_of(loc)), 0.0)
+        for rid, loc in self.loc.items():
+            loc.predict(self._odom(rid), 0.0)
             if isinstance(loc, Localizer):
                 loc.mark_stop()
         self.observer = observer
@@ -362,9 +362,6 @@ class _Harness:
         self.result = LeapfrogResult(cfg)
 
     # -- plumbing ---------------------------------------------------------------------------
-    def _id_of(self, loc: Localizer | TeamMember) -> int:
-        return next(rid for rid, v in self.loc.items() if v is loc)
-
     def _odom(self, rid: int) -> tuple[float, float, float]:
         o = self.sim.odometry(rid)
         return (o.x_m, o.y_m, o.theta_rad)
