@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from teamd import fastcore
 from teamd.localize import Localizer
 from teamd.smoother import SmootherSettings, Stop, TeamSmoother
 from teamd.teamfilter import TeamFilter
@@ -67,8 +68,10 @@ def bench_localizer() -> None:
 
 def bench_team_filter() -> None:
     """The joint filter for n robots: one stationary round of 3 ranges (a fix), one odometry
-    step of the mover, one zero-velocity step of a standing robot."""
+    step of the mover, one zero-velocity step of a standing robot. The fix is timed on the
+    compiled kernel (teamd.fastcore; "nan" when it is not built) and on the numpy path."""
     rng = np.random.default_rng(2)
+    kernel = fastcore.AVAILABLE
     for n in (4, 8, 16):
         poses = {r: (1.0 * r, 0.6 * (-1) ** r, 0.0) for r in range(n)}
         covs = {r: np.diag([1e-4, 1e-4, 1e-6]) for r in range(n)}
@@ -89,9 +92,15 @@ def bench_team_filter() -> None:
         def stand(f: TeamFilter = f) -> None:
             f.predict(0, 0.0, 0.0, 4e-5, 0.05)
 
-        print(f"team filter n={n:2d} ({5 * n} states): fix {_cpu_us(fix, 200):6.0f} µs, "
-              f"odometry step {_cpu_us(drive, 1000):5.0f} µs, standing step "
-              f"{_cpu_us(stand, 1000):5.0f} µs CPU")  # fmt: skip
+        fix_us = {}
+        for path, on in (("C", True), ("Python", False)):
+            # update_ranges reads the switch per call; off, it runs the numpy fallback
+            fastcore.AVAILABLE = on and kernel
+            fix_us[path] = _cpu_us(fix, 200) if kernel or not on else math.nan
+        fastcore.AVAILABLE = kernel
+        print(f"team filter n={n:2d} ({5 * n} states): fix C {fix_us['C']:5.0f} µs, Python "
+              f"{fix_us['Python']:5.0f} µs; odometry step {_cpu_us(drive, 1000):5.0f} µs, "
+              f"standing step {_cpu_us(stand, 1000):5.0f} µs CPU")  # fmt: skip
 
 
 def bench_smoother() -> None:

@@ -8,7 +8,7 @@ teamd.localize) and ``team`` (the joint filter handed from mover to mover, teamd
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/leapfrog.py
         [--world corridor|ymaze|lavatube] [--seeds 10] [--progress 100] [--duration S]
         [--robots 4] [--estimators paper,ekf,team] [--odom-heading imu|wheels]
-        [--nlos] [--team-moving] [--smoother]
+        [--nlos] [--team-standing] [--noise default|matched] [--smoother]
 
 Errors: the issue's budget (teamd.sim.leapfrog.drift_params: 1 % wheel-radius scale error per
 robot, gyro bias 0.05 °/s, UWB σ 0.1 m, 10 samples, LiDAR σ 0.01 m), IMU heading with the
@@ -27,7 +27,14 @@ import numpy as np
 from scipy.stats import chi2
 
 from teamd.localize import Localizer, OdomNoise
-from teamd.sim.leapfrog import LeapfrogConfig, SmootherObserver, drift_params, run_leapfrog
+from teamd.sim.leapfrog import (
+    LeapfrogConfig,
+    SmootherObserver,
+    drift_params,
+    matched_noise,
+    nees_mc_band,
+    run_leapfrog,
+)
 
 
 def main() -> None:
@@ -41,17 +48,30 @@ def main() -> None:
     ap.add_argument("--estimators", default="paper,ekf,team")
     ap.add_argument("--odom-heading", choices=("imu", "wheels"), default="imu")
     ap.add_argument("--nlos", action="store_true", help="UWB NLOS bias behind walls")
-    ap.add_argument("--team-moving", action="store_true", help="team: fuse rounds while driving")
+    ap.add_argument(
+        "--team-standing",
+        action="store_true",
+        help="team: fuse only the standing round of each hop",
+    )
+    ap.add_argument(
+        "--noise",
+        choices=("default", "matched"),
+        default="default",
+        help="filters' motion model: OdomNoise() or the simulator's own",
+    )
     ap.add_argument("--smoother", action="store_true", help="ekf: team smoother in the loop")
     a = ap.parse_args()
     params = drift_params(uwb_nlos=a.nlos, odom_heading=a.odom_heading)
     noise = OdomNoise() if a.odom_heading == "imu" else OdomNoise.wheels()
+    if a.noise == "matched":
+        noise = matched_noise(params)
     init_cov = np.diag([0.01**2, 0.01**2, math.radians(0.1) ** 2])
     print(f"world {a.world}, {a.robots} robots, seeds {a.seed0}..{a.seed0 + a.seeds - 1}, "
           f"progress {a.progress} m, duration {a.duration} s, heading {a.odom_heading}, "
           f"nlos {a.nlos}")  # fmt: skip
     for est in a.estimators.split(","):
         worst, nees, cpu, final, mx = [], [], [], [], []
+        nees_runs: list[np.ndarray] = []
         t0 = time.perf_counter()
         smooth_ms: list[float] = []
         sim_s: list[float] = []
@@ -59,7 +79,7 @@ def main() -> None:
             cfg = LeapfrogConfig(
                 world=a.world, n_robots=a.robots, seed=seed, estimator=est,
                 progress_m=a.progress, duration_s=a.duration, params=params,
-                team_moving_rounds=a.team_moving,
+                team_moving_rounds=not a.team_standing,
             )  # fmt: skip
             obs = SmootherObserver() if a.smoother and est == "ekf" else None
             kind = "ekf" if est == "team" else est
@@ -70,6 +90,7 @@ def main() -> None:
             r = run_leapfrog(cfg, make, obs)
             worst.append(r.worst_err_m)
             nees += r.hop_nees
+            nees_runs.append(np.asarray(r.hop_nees).reshape(-1, a.robots))
             cpu.append(r.cpu_per_update_s)
             final.append(r.final_worst_m)
             mx.append(r.max_err_m)
@@ -82,7 +103,8 @@ def main() -> None:
         prog = [i * LeapfrogConfig().checkpoint_m for i in range(n)]
         label = (
             est
-            + (" +moving" if a.team_moving and est == "team" else "")
+            + (" standing-only" if a.team_standing and est == "team" else "")
+            + (" matched-noise" if a.noise == "matched" else "")
             + (" +smoother" if smooth_ms else "")
         )
         print(f"\n== {label} ({time.perf_counter() - t0:.0f} s wall, "
@@ -96,6 +118,15 @@ def main() -> None:
               f" m; max over run: median {np.median(mx):.2f} m, worst {max(mx):.2f} m")  # fmt: skip
         print(f"NEES (2-D): mean {N.mean():.2f} (95 % bounds for the mean {lo:.2f}..{hi:.2f}), "
               f"median {np.median(N):.2f}, {np.mean(N > 5.991):.1%} above χ²(2) 95 %")  # fmt: skip
+        # the Monte-Carlo test: at each (hop, robot), the mean NEES over the seeds
+        h = min(x.shape[0] for x in nees_runs)
+        mc, mlo, mhi, inside = nees_mc_band(np.stack([x[:h].ravel() for x in nees_runs]))
+        print(
+            f"NEES Monte-Carlo test ({len(nees_runs)} runs, {h} hops x {a.robots} robots): "
+            f"mean over runs inside the 95 % band {mlo:.2f}..{mhi:.2f} at {inside:.0%} of "
+            f"instants (95 % if consistent); mean {mc.mean():.2f}, "
+            f"first/last third {mc[: mc.size // 3].mean():.2f}/{mc[-mc.size // 3 :].mean():.2f}"
+        )
         print(f"CPU per range update: median {1e6 * np.median(cpu):.0f} µs")
         if smooth_ms:
             print(f"smoother: median {np.median(smooth_ms):.1f} ms per solve (one per stop)")

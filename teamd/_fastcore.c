@@ -1,10 +1,13 @@
 /*
- * teamd._fastcore: the two per-message hot paths of teamd in C (use them via teamd.fastcore).
+ * teamd._fastcore: the per-message hot paths of teamd in C (use them via teamd.fastcore).
  *
  *   wls2(anchors, ranges, sigmas, prior)  2-D weighted Gauss-Newton trilateration, the whole
  *       `trilaterate(method="wls")` path of teamd/localize.py for k anchors (spec 6.2).
  *   trace_cells(u0, v0, du, dv, hit)      the per-crossing cell set of teamd/grid.py
  *       `trace_scan` (Amanatides & Woo 1987), free/occupied codes in one window.
+ *   team_range_update(...)                 one range round of the joint team filter,
+ *       teamd/teamfilter.py `TeamFilter.update_ranges` (optimal gain); see kernel 3 below
+ *       for why it agrees to rounding rather than to the bit.
  *
  * Exactness. The Python code is the reference and this file is its twin, not an
  * approximation: every expression is evaluated in the reference's order in IEEE double
@@ -939,6 +942,387 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------------------------------
+ * Kernel 3: one range round of the joint team filter (teamfilter.TeamFilter.update_ranges,
+ * the optimal-gain branch: _linearise, _jacobian, the gate, the iterated update, P - K PH^T)
+ *
+ * Not bit-identical, unlike kernels 1 and 2: numpy's products run in BLAS and its solve in
+ * LAPACK (LU), whose summation orders are their own. The sums here skip the zeros of H and S
+ * is solved by Cholesky, so results agree to rounding (about 1e-15 relative); the discrete
+ * decisions (the gate, the relinearisation test) can differ only within that of a threshold.
+ * ---------------------------------------------------------------------------------------- */
+
+#define TEAM_ITERATIONS 3      /* teamfilter._ITERATIONS */
+#define TEAM_RELINEARISE_M 0.05 /* teamfilter._RELINEARISE_M */
+#define TEAM_STATE 5           /* teamfilter.STATE */
+#define TEAM_THETA 2           /* theta's place in a robot's block */
+
+typedef struct {
+    Py_ssize_t n, m, i;        /* states, ranges in use, the mover's first state */
+    const double *P;           /* (n, n), C order */
+    Py_ssize_t col[MAX_ANCHORS];
+    double r[MAX_ANCHORS], var[MAX_ANCHORS], ox[MAX_ANCHORS], oy[MAX_ANCHORS];
+    /* the linearisation: H row j is (ux, uy, ut) on the mover's x, y, theta and (-ux, -uy)
+     * on peer j's x, y */
+    double ux[MAX_ANCHORS], uy[MAX_ANCHORS], ut[MAX_ANCHORS], d[MAX_ANCHORS];
+    double S[MAX_ANCHORS * MAX_ANCHORS];
+    double *PH; /* (n, m): P H^T */
+    double *K;  /* (n, m) */
+} team_round;
+
+/* _jacobian and _linearise at x: predicted ranges, H, P H^T and S = H P H^T + R. */
+static void team_linearise(team_round *t, const double *x)
+{
+    Py_ssize_t n = t->n, m = t->m, i = t->i;
+    const double *P = t->P;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        Py_ssize_t c = t->col[j];
+        double dx = x[i] - x[c] - t->ox[j];
+        double dy = x[i + 1] - x[c + 1] - t->oy[j];
+        double d = hypot(dx, dy); /* np.hypot is libm's */
+        d = d < 1e-9 ? 1e-9 : d;  /* np.maximum: NaN stays NaN */
+        t->d[j] = d;
+        t->ux[j] = dx / d;
+        t->uy[j] = dy / d;
+        t->ut[j] = t->ux[j] * t->oy[j] - t->uy[j] * t->ox[j];
+    }
+    for (Py_ssize_t a = 0; a < n; a++) {
+        const double *pa = P + a * n;
+        double *pha = t->PH + a * m;
+        double pi0 = pa[i], pi1 = pa[i + 1], pi2 = pa[i + 2];
+        for (Py_ssize_t j = 0; j < m; j++) {
+            Py_ssize_t c = t->col[j];
+            pha[j] = t->ux[j] * pi0 + t->uy[j] * pi1 + t->ut[j] * pi2 - t->ux[j] * pa[c] -
+                     t->uy[j] * pa[c + 1];
+        }
+    }
+    const double *ph0 = t->PH + i * m, *ph1 = ph0 + m, *ph2 = ph1 + m;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        const double *pc0 = t->PH + t->col[j] * m, *pc1 = pc0 + m;
+        for (Py_ssize_t l = 0; l < m; l++) {
+            t->S[j * m + l] = t->ux[j] * ph0[l] + t->uy[j] * ph1[l] + t->ut[j] * ph2[l] -
+                              t->ux[j] * pc0[l] - t->uy[j] * pc1[l];
+        }
+        t->S[j * m + j] += t->var[j];
+    }
+}
+
+/* K = P H^T S^-1 by Cholesky of S (its lower triangle). 0 when S is not positive definite
+ * (or not finite): the caller declines and numpy's solve decides. */
+static int team_gain(team_round *t, double *L)
+{
+    Py_ssize_t m = t->m;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        for (Py_ssize_t l = 0; l <= j; l++) {
+            double acc = t->S[j * m + l];
+            for (Py_ssize_t q = 0; q < l; q++) {
+                acc -= L[j * m + q] * L[l * m + q];
+            }
+            if (l == j) {
+                if (!(acc > 0.0) || !isfinite(acc)) {
+                    return 0;
+                }
+                L[j * m + j] = sqrt(acc);
+            }
+            else {
+                L[j * m + l] = acc / L[l * m + l];
+            }
+        }
+    }
+    for (Py_ssize_t a = 0; a < t->n; a++) {
+        const double *b = t->PH + a * m;
+        double *k = t->K + a * m;
+        for (Py_ssize_t j = 0; j < m; j++) { /* L y = b */
+            double acc = b[j];
+            for (Py_ssize_t q = 0; q < j; q++) {
+                acc -= L[j * m + q] * k[q];
+            }
+            k[j] = acc / L[j * m + j];
+        }
+        for (Py_ssize_t j = m - 1; j >= 0; j--) { /* L^T k = y */
+            double acc = k[j];
+            for (Py_ssize_t q = j + 1; q < m; q++) {
+                acc -= L[q * m + j] * k[q];
+            }
+            k[j] = acc / L[j * m + j];
+        }
+    }
+    return 1;
+}
+
+/* P - K (P H^T)^T, symmetrised, into Po; 0 when a value is not finite. K PH^T is symmetric to
+ * rounding (PH S^-1 PH^T), so one triangle of it serves both halves. The caller declines
+ * what is not finite (the reference then keeps the state, or stores an overflowed average):
+ * numpy decides such rounds. */
+static int team_covariance(const team_round *t, double *Po)
+{
+    Py_ssize_t n = t->n, m = t->m;
+    const double *P = t->P;
+    uint64_t bad = 0;
+    for (Py_ssize_t a = 0; a < n; a++) {
+        const double *ka = t->K + a * m, *pa = P + a * n;
+        for (Py_ssize_t b = a; b < n; b++) {
+            const double *phb = t->PH + b * m;
+            double acc = 0.0;
+            for (Py_ssize_t j = 0; j < m; j++) {
+                acc += ka[j] * phb[j];
+            }
+            double v = 0.5 * ((pa[b] - acc) + (P[b * n + a] - acc));
+            uint64_t u;
+            memcpy(&u, &v, sizeof u);
+            bad |= (u & 0x7ff0000000000000u) == 0x7ff0000000000000u; /* inf or NaN */
+            Po[a * n + b] = Po[b * n + a] = v;
+        }
+    }
+    return !bad;
+}
+
+/* numpy's float remainder (npy_divmod) for a positive divisor: the sign of the divisor. */
+static inline double np_mod(double a, double b)
+{
+    double mod = fmod(a, b);
+    if (mod) {
+        if (mod < 0.0) {
+            mod += b;
+        }
+    }
+    else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+static int get_f8(PyObject *obj, Py_buffer *view, int flags, Py_ssize_t n, int ndim)
+{
+    if (PyObject_GetBuffer(obj, view, flags | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    if (is_native_f8(view) && view->ndim == ndim && view->shape[0] == n &&
+        (ndim == 1 || view->shape[1] == n)) {
+        return 1;
+    }
+    PyBuffer_Release(view);
+    return 0;
+}
+
+/* team_range_update(x, P, base, peer_bases, ranges, sigmas, offsets, gate_chi2, x_out, P_out)
+ * -> (used, gated, dropped, updated) or None to decline; see teamd.fastcore. */
+static PyObject *fastcore_team_range_update(PyObject *self, PyObject *const *args,
+                                            Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError,
+                        "team_range_update(x, P, base, peer_bases, ranges, sigmas, offsets, "
+                        "gate_chi2, x_out, P_out) takes 10 arguments");
+        return NULL;
+    }
+    team_round *t = NULL;
+    double *work = NULL;
+    PyObject *result = NULL;
+    Py_buffer bx, bP, bxo, bPo;
+    int held = 0; /* how many of bx, bP, bxo, bPo are held */
+    double r[MAX_ANCHORS], s[MAX_ANCHORS], ox[MAX_ANCHORS], oy[MAX_ANCHORS];
+    Py_ssize_t cols[MAX_ANCHORS], k, ns, no;
+
+    PyObject *bases = args[3];
+    if (!PyList_Check(bases) || PyList_GET_SIZE(bases) > MAX_ANCHORS) {
+        goto decline;
+    }
+    k = PyList_GET_SIZE(bases);
+    if (read_vector(args[4], r, MAX_ANCHORS, &ns, 0) < 0 || ns != k ||
+        read_vector(args[5], s, MAX_ANCHORS, &ns, 0) < 0 || ns != k) {
+        goto decline;
+    }
+    if (args[6] == Py_None) {
+        for (Py_ssize_t j = 0; j < k; j++) {
+            ox[j] = oy[j] = 0.0;
+        }
+    }
+    else if (read_anchors(args[6], ox, oy, &no) < 0 || no != k) {
+        goto decline;
+    }
+    double gate = PyFloat_AsDouble(args[7]);
+    if (gate == -1.0 && PyErr_Occurred()) {
+        PyErr_Clear();
+        goto decline;
+    }
+    Py_ssize_t base = PyLong_AsSsize_t(args[2]);
+    if (base == -1 && PyErr_Occurred()) {
+        PyErr_Clear();
+        goto decline;
+    }
+    Py_ssize_t n = PyObject_Length(args[0]);
+    if (n < 0) {
+        PyErr_Clear();
+        goto decline;
+    }
+    if (base < 0 || base + TEAM_STATE > n) {
+        goto decline;
+    }
+    for (Py_ssize_t j = 0; j < k; j++) {
+        cols[j] = PyLong_AsSsize_t(PyList_GET_ITEM(bases, j));
+        if (cols[j] == -1 && PyErr_Occurred()) {
+            PyErr_Clear();
+            goto decline;
+        }
+        if (cols[j] < -1 || cols[j] + 2 > n) {
+            goto decline;
+        }
+    }
+    if (!get_f8(args[0], &bx, 0, n, 1)) {
+        goto decline;
+    }
+    held = 1;
+    if (!get_f8(args[1], &bP, 0, n, 2)) {
+        goto decline;
+    }
+    held = 2;
+    if (!get_f8(args[8], &bxo, PyBUF_WRITABLE, n, 1)) {
+        goto decline;
+    }
+    held = 3;
+    if (!get_f8(args[9], &bPo, PyBUF_WRITABLE, n, 2)) {
+        goto decline;
+    }
+    held = 4;
+
+    t = PyMem_Malloc(sizeof(team_round));
+    /* PH, K (n, m); L (m, m); x, x_new, step (n) */
+    work = PyMem_Malloc(sizeof(double) * (size_t)(2 * n * (k > 0 ? k : 1) +
+                                                  MAX_ANCHORS * MAX_ANCHORS + 3 * n + 1));
+    if (t == NULL || work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    t->n = n;
+    t->i = base;
+    t->P = bP.buf;
+    t->PH = work;
+    t->K = work + n * k;
+    double *L = t->K + n * k, *x = L + MAX_ANCHORS * MAX_ANCHORS, *x_new = x + n,
+           *step = x_new + n;
+    const double *x0 = bx.buf;
+
+    /* rows the Python path drops before the filter sees them */
+    Py_ssize_t m = 0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        if (isfinite(r[j]) && r[j] >= 0.0 && isfinite(s[j]) && s[j] > 0.0 && isfinite(ox[j]) &&
+            isfinite(oy[j]) && cols[j] >= 0) {
+            t->col[m] = cols[j];
+            t->r[m] = r[j];
+            t->var[m] = s[j] * s[j];
+            t->ox[m] = ox[j];
+            t->oy[m] = oy[j];
+            m++;
+        }
+    }
+    Py_ssize_t dropped = k - m, gated = 0;
+    int updated = 0;
+    if (m == 0) {
+        goto report;
+    }
+    t->m = m;
+    team_linearise(t, x0);
+    /* gate each range on its own innovation at the prediction, then keep the rest */
+    Py_ssize_t kept = 0;
+    for (Py_ssize_t j = 0; j < m; j++) {
+        double e = t->r[j] - t->d[j];
+        if (e * e <= gate * t->S[j * m + j]) {
+            t->col[kept] = t->col[j];
+            t->r[kept] = t->r[j];
+            t->var[kept] = t->var[j];
+            t->ox[kept] = t->ox[j];
+            t->oy[kept] = t->oy[j];
+            kept++;
+        }
+    }
+    gated = m - kept;
+    if (kept == 0) {
+        goto report;
+    }
+    if (gated) {
+        /* PH and K keep their (n, m) layout with the smaller m */
+        m = t->m = kept;
+        t->K = t->PH + n * m;
+        team_linearise(t, x0);
+    }
+    memcpy(x, x0, sizeof(double) * (size_t)n);
+    for (int it = 0; it < TEAM_ITERATIONS; it++) { /* iterated EKF */
+        if (it) {
+            team_linearise(t, x);
+        }
+        if (!team_gain(t, L)) {
+            goto decline;
+        }
+        double v[MAX_ANCHORS];
+        Py_ssize_t i = t->i;
+        for (Py_ssize_t j = 0; j < m; j++) {
+            Py_ssize_t c = t->col[j];
+            double h = t->ux[j] * (x0[i] - x[i]) + t->uy[j] * (x0[i + 1] - x[i + 1]) +
+                       t->ut[j] * (x0[i + 2] - x[i + 2]) - t->ux[j] * (x0[c] - x[c]) -
+                       t->uy[j] * (x0[c + 1] - x[c + 1]);
+            v[j] = t->r[j] - t->d[j] - h;
+        }
+        for (Py_ssize_t a = 0; a < n; a++) {
+            const double *ka = t->K + a * m;
+            double acc = 0.0;
+            for (Py_ssize_t j = 0; j < m; j++) {
+                acc += ka[j] * v[j];
+            }
+            step[a] = acc;
+            x_new[a] = x0[a] + acc;
+        }
+        /* the largest change of a state H touches; NaN never counts as converged */
+        int done = 1;
+        for (Py_ssize_t q = 0; q < 3 + 2 * m && done; q++) {
+            Py_ssize_t a = q < 3 ? i + q : t->col[(q - 3) / 2] + (q - 3) % 2;
+            done = fabs(x_new[a] - x[a]) < TEAM_RELINEARISE_M;
+        }
+        memcpy(x, x_new, sizeof(double) * (size_t)n);
+        if (done) {
+            break;
+        }
+    }
+    double *xo = bxo.buf;
+    int finite = team_covariance(t, bPo.buf);
+    for (Py_ssize_t a = 0; a < n; a++) {
+        finite &= isfinite(step[a]);
+    }
+    if (!finite) {
+        goto decline;
+    }
+    /* TeamFilter._wrap: every robot's heading into [-pi, pi) */
+    const double pi = 3.141592653589793;
+    for (Py_ssize_t a = 0; a < n; a++) {
+        xo[a] = a % TEAM_STATE == TEAM_THETA ? np_mod(x[a] + pi, 2.0 * pi) - pi : x[a];
+    }
+    updated = 1;
+report:
+    result = Py_BuildValue("(nnnO)", updated ? m : (Py_ssize_t)0, gated, dropped,
+                           updated ? Py_True : Py_False);
+    goto done;
+decline:
+    result = Py_NewRef(Py_None);
+done:
+    PyMem_Free(work);
+    PyMem_Free(t);
+    if (held >= 4) {
+        PyBuffer_Release(&bPo);
+    }
+    if (held >= 3) {
+        PyBuffer_Release(&bxo);
+    }
+    if (held >= 2) {
+        PyBuffer_Release(&bP);
+    }
+    if (held >= 1) {
+        PyBuffer_Release(&bx);
+    }
+    return result;
+}
+
 /* ------------------------------------------------------------------------------------------ */
 
 static PyMethodDef fastcore_methods[] = {
@@ -949,6 +1333,10 @@ static PyMethodDef fastcore_methods[] = {
     {"trace_cells", (PyCFunction)(void (*)(void))fastcore_trace_cells, METH_FASTCALL,
      "trace_cells(u0, v0, du, dv, hit) -> (cmin, rmin, height, width, codes); see "
      "teamd.fastcore.trace_cells."},
+    {"team_range_update", (PyCFunction)(void (*)(void))fastcore_team_range_update, METH_FASTCALL,
+     "team_range_update(x, P, base, peer_bases, ranges, sigmas, offsets, gate_chi2, x_out, "
+     "P_out) -> (used, gated, dropped, updated), the new mean and covariance written to x_out "
+     "and P_out when updated; or None to decline. See teamd.fastcore.team_range_update."},
     {NULL, NULL, 0, NULL},
 };
 

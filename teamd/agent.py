@@ -24,7 +24,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import AsyncIterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -46,7 +46,7 @@ from teamd.localize import (
     trilaterate,
 )
 from teamd.mesh import Mesh, Overflow, Query
-from teamd.tdma_clock import Clock, ScheduleLimits, TdmaSchedule, TdmaTimer
+from teamd.tdma_clock import Clock, ScheduleLimits, Slot, TdmaSchedule, TdmaTimer
 from teamd.teamfilter import TeamFilter, TeamMember
 from teamd.teaminit import RangeMatrix, heading_and_handedness
 from teamd.tilestore import TileStore
@@ -230,13 +230,14 @@ class AgentCounters:
     scans_skipped_static: int = 0
     scans_before_init: int = 0
     unknown_robots: int = 0
+    poses_not_alive: int = 0  # pose reports from robots without a liveliness token, ignored
     poses_sent: int = 0
     tiles_sent: int = 0
     queries_served: int = 0
     device_errors: int = 0
     schedule_reforms: int = 0
-    team_rounds: int = 0  # stationary rounds fused into the joint team filter
-    team_no_stop_round: int = 0  # own windows that ended before a stationary round
+    team_rounds: int = 0  # rounds fused into the joint team filter
+    team_handover_late: int = 0  # own windows begun without the predecessor's joint state
     team_states_sent: int = 0
     team_states_adopted: int = 0
     team_states_bad: int = 0
@@ -279,7 +280,8 @@ class Agent:
         self.team: TeamFilter | None = None
         self._team_t = -math.inf  # team time of the joint state held
         self._team_me: TeamMember | None = None  # set during this robot's own window
-        self._team_fused = False
+        self._team_news = asyncio.Event()  # a newer joint state was adopted
+        self._range_s = 0.5  # the last range's duration: a team round must end in the window
         self.localizer = Localizer(
             pose0,
             estimator="ekf" if self.uses_team else config.estimator,
@@ -390,6 +392,11 @@ class Agent:
     async def _radio_receive(self) -> None:
         async for msg in self._valid_messages(self.keys.all_poses(), Overflow.LATEST_PER_KEY):
             if isinstance(msg, PoseMsg) and msg.robot != self.id:
+                if msg.robot not in self.alive:
+                    # its liveliness token is gone (or not seen yet): a late report from a
+                    # dead robot must not bring it back as an anchor; the next one will do
+                    self.counters.poses_not_alive += 1
+                    continue
                 self.neighbours.update(msg, self.clock.now())
 
     async def _ranges_receive(self) -> None:
@@ -430,6 +437,7 @@ class Agent:
             f.counters = self.team.counters  # cumulative over the states this robot held
         self.team, self._team_t = f, msg.t
         self.counters.team_states_adopted += 1
+        self._team_news.set()
         if self.id in f and not self.moving:
             self._take_team_pose(self.clock.now())
         return True
@@ -440,25 +448,32 @@ class Agent:
         self.localizer.reset((p.x_m, p.y_m, p.theta_rad), p.covariance, stamp_s, "fix")
         self.history.append(stamp_s, (p.x_m, p.y_m, p.theta_rad))
 
-    def _team_begin(self, odom: Odometry) -> None:
-        """At the start of this robot's window: the joint state to continue (rebuilt from the
-        published marginals when the team changed), with this robot's own gyro bias and wheel
-        scale, which it measured while standing."""
-        members = [self.id]
-        for rid in sorted(self.alive - {self.id}):
-            if self.neighbours.get(rid) is not None:
-                members.append(rid)
-        members.sort()
+    async def _team_begin(self, slot: Slot) -> None:
+        """At the start of this robot's window: wait (bounded) for the joint state its
+        predecessor published at the end of its window, grow it by robots it lacks, and put
+        in this robot's own gyro bias, which it measured while standing."""
+        since = slot.start_s - self.config.window_s  # the predecessor's window began then
+        if len(self.alive) > 1 and self._team_t < since:
+            deadline = self.clock.now() + self.config.team_handover_wait_s
+            while self._team_t < since and self.clock.now() < deadline:
+                self._team_news.clear()
+                try:
+                    await self.clock.wait_for(self._team_news.wait(), deadline - self.clock.now())
+                except TimeoutError:
+                    break
+            if self._team_t < since:
+                self.counters.team_handover_late += 1
+        members = {self.id} | {
+            rid for rid in self.alive - {self.id} if self.neighbours.get(rid) is not None
+        }
         f = self.team
-        if f is None or set(f.ids) != set(members):
+        new = members if f is None else members - set(f.ids)
+        if new:
             poses: dict[int, tuple[float, float, float]] = {}
             covs: dict[int, FloatArray] = {}
-            for rid in members:
+            for rid in new:
                 nb = self.neighbours.get(rid)
-                if f is not None and rid in f:
-                    p = f.pose(rid)
-                    poses[rid], covs[rid] = (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)
-                elif rid == self.id or nb is None:
+                if rid == self.id or nb is None:
                     p = self.pose
                     poses[rid], covs[rid] = (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)
                 else:
@@ -468,29 +483,19 @@ class Agent:
                     covs[rid] = np.array(
                         [[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]]
                     )
-            counters = None if f is None else f.counters
-            f = TeamFilter(poses, covs, self.localizer.odom_noise)
-            if counters is not None:
-                f.counters = counters
+            f = (
+                TeamFilter(poses, covs, self.localizer.odom_noise)
+                if f is None
+                else f.with_robots(poses, covs)
+            )
             self.team = f
             self.counters.team_rebuilds += 1
-        f.set_systematic(self.id, *self.localizer.systematic())
+        assert f is not None  # this robot is always a member
+        b, var_b, _, _ = self.localizer.systematic()
+        f.set_bias(self.id, b, var_b)
+        odom = await self._odometry_now()
         self._team_me = TeamMember(f, self.id)
         self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
-        self._team_fused = False
-
-    def _team_fuse(self, obs: Sequence[_Obs]) -> None:
-        """A round taken standing, after the drive: into the joint filter, then published."""
-        me = self._team_me
-        if me is None or self._team_fused:
-            return
-        stamp = max(o.stamp_s for o in obs)
-        sig = [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs]
-        me.update_peers([o.nb.robot_id for o in obs], [o.mean_m for o in obs], sig, stamp)
-        self._team_fused = True
-        self.counters.team_rounds += 1
-        self._take_team_pose(stamp)
-        self._team_end(stamp)
 
     def _team_end(self, stamp_s: float) -> None:
         f = self.team
@@ -791,21 +796,22 @@ class Agent:
             # over from a robot that just died is taken at once, not a window later.
             slot = await self._timer.wait_window()
             self._window += 1
-            drive_end = slot.buffer_start_s
+            drive_end = range_end = slot.buffer_start_s
             if self.uses_team:
-                # stop early enough for one round of ranges standing: the joint filter's input
+                # the joint state must be published before the next mover starts from it: the
+                # rounds end with the drive, and the buffer carries the hand-over
                 drive_end = max(slot.start_s, drive_end - self.config.team_stop_round_s)
-                self._team_begin(await self._odometry_now())
+                await self._team_begin(slot)
+            else:
+                range_end = slot.end_s
             try:
                 async with asyncio.TaskGroup() as tg:
                     tg.create_task(self._drive(drive_end), name=f"r{self.id}-drive")
-                    tg.create_task(self._range_until(slot.end_s), name=f"r{self.id}-ranging")
+                    tg.create_task(self._range_until(range_end), name=f"r{self.id}-ranging")
             finally:
                 if self._team_me is not None:
-                    if not self._team_fused:
-                        self.counters.team_no_stop_round += 1
-                        self._take_team_pose(self.clock.now())
-                        self._team_end(self.clock.now())
+                    self._take_team_pose(self.clock.now())
+                    self._team_end(self.clock.now())
                     self._team_me = None
             await self.clock.sleep_until(slot.end_s)
 
@@ -871,7 +877,7 @@ class Agent:
         of its sampling (:meth:`_at_instant`). The EKF also takes rounds of fewer than 3 ranges
         (a partial update).
         """
-        partial_ok = self.config.estimator == "ekf"
+        partial_ok = self.config.estimator in ("ekf", "team")
         while self.clock.now() < end_s:
             anchors = self._choose_anchors()
             if len(anchors) < 3 and not partial_ok:
@@ -883,16 +889,18 @@ class Agent:
                 await self.clock.sleep(min(0.5, max(0.0, end_s - self.clock.now())))
                 continue
             obs: list[_Obs] = []
-            started_moving = self.moving
             for nb in anchors:
-                if self.clock.now() >= end_s:
+                # the joint filter's rounds must be in before its hand-over: no range that
+                # would end after end_s
+                reserve = self._range_s if self.uses_team else 0.0
+                if self.clock.now() + reserve >= end_s:
                     break
-                if self.uses_team and started_moving and not self.moving:
-                    break  # the drive stopped: start the standing round at once
                 t_start = self.devices.radio.now_s()
+                t0 = self.clock.now()
                 reading = await self.devices.radio.range(
                     nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
                 )
+                self._range_s = max(0.0, self.clock.now() - t0)
                 if reading is None:
                     self.counters.ranges_missing += 1
                     continue
@@ -903,8 +911,8 @@ class Agent:
                 obs.append(o)
             if obs:
                 self._apply_ranges(obs)
-                if self.uses_team and not started_moving and not self.moving:
-                    self._team_fuse(obs)
+            elif self.uses_team and self.clock.now() + self._range_s >= end_s:
+                return
 
     def _choose_anchors(self) -> list[Neighbour]:
         # In concurrent mode (the paper's simulation setting) everyone drives and ranges at
@@ -934,9 +942,16 @@ class Agent:
         """
         if self.config.estimator == "paper":
             return o.nb.xy
-        a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
         a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
         anchor = a1 if a1 is not None else o.nb.xy
+        off = self._instant_offset(o, t_to)
+        return (anchor[0] + off[0], anchor[1] + off[1])
+
+    def _instant_offset(self, o: _Obs, t_to: float) -> tuple[float, float]:
+        """The virtual-anchor shift of ``o`` to ``t_to``: this robot's displacement since the
+        range (its heading turns the odometry into the team frame) minus the anchor's."""
+        a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
+        a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
         me = (0.0, 0.0)
         q0 = self._odo_history.at(o.t_mid_s, 0.25)
         q1 = self._odo_history.at(t_to, 0.25)
@@ -945,7 +960,7 @@ class Agent:
         moved = (0.0, 0.0)
         if a0 is not None and a1 is not None:
             moved = (a1[0] - a0[0], a1[1] - a0[1])
-        return anchor_at_instant((anchor[0], anchor[1]), me, moved)
+        return anchor_at_instant((0.0, 0.0), me, moved)
 
     def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
         stamp = max(o.stamp_s for o in obs)
@@ -959,9 +974,20 @@ class Agent:
             [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],
             dtype=np.float64,
         )
-        est = self.localizer.update_ranges(
-            anchors_xy, ranges_m, sigmas_m, stamp, anchor_cov=anchor_cov, moving=self.moving
-        )
+        if self._team_me is not None:
+            # this robot's window: the round goes into the joint filter, which weighs each
+            # anchor by what the team knows of it; the live pose follows the joint estimate
+            offsets = np.array([self._instant_offset(o, stamp) for o in obs], dtype=np.float64)
+            peers = [o.nb.robot_id for o in obs]
+            est = self._team_me.update_peers(peers, ranges_m, sigmas_m, stamp, offsets)
+            self.counters.team_rounds += 1
+            self._take_team_pose(stamp)
+            if est.n_anchors == 0:
+                est = replace(est, source="odometry")  # every range gated or dropped
+        else:
+            est = self.localizer.update_ranges(
+                anchors_xy, ranges_m, sigmas_m, stamp, anchor_cov=anchor_cov, moving=self.moving
+            )
         if est.source == "fix":
             self.counters.fixes += 1
         else:

@@ -77,7 +77,9 @@ def sim(
         20.0
     ),
     mode: Annotated[str, typer.Option(help="tdma or concurrent")] = "tdma",
-    estimator: Annotated[str, typer.Option(help="paper, fix, ekf or team")] = "ekf",
+    estimator: Annotated[
+        str, typer.Option(help="auto (team in TDMA, ekf concurrent), paper, fix, ekf or team")
+    ] = "auto",
     lidar_hz: Annotated[float, typer.Option(help="LiDAR rate in Hz (paper: 5, throttled 0.1)")] = (
         5.0
     ),

@@ -74,11 +74,17 @@ class AgentConfig(_Strict):
     mode: Literal["tdma", "concurrent"] = "tdma"
     window_s: Annotated[float, Field(gt=0)] = 5.0
     buffer_s: Annotated[float, Field(ge=0)] = 0.3
-    # "team": the joint filter handed from mover to mover (teamd.teamfilter; TDMA only)
-    estimator: Literal["paper", "fix", "ekf", "team"] = "ekf"
-    # estimator "team": the drive stops this long before the window's buffer, so one round of
-    # ranges is taken standing (3 anchors x 10 samples at the Pozyx's 20 Hz = 1.5 s)
-    team_stop_round_s: Annotated[float, Field(ge=0)] = 2.0
+    # "team": the joint filter handed from mover to mover (teamd.teamfilter; TDMA only);
+    # "auto" (the default) is "team" in TDMA and "ekf", the per-robot filter, in concurrent mode
+    estimator: Literal["auto", "paper", "fix", "ekf", "team"] = "auto"
+    # estimator "team": every round of the mover's window goes into the joint filter, moving
+    # or not; > 0 stops the drive this long before the window's buffer so the window also ends
+    # with rounds taken standing (3 anchors x 10 samples at the Pozyx's 20 Hz = 1.5 s a round)
+    team_stop_round_s: Annotated[float, Field(ge=0)] = 0.0
+    # estimator "team": how long a mover waits, at the start of its window, for the joint state
+    # its predecessor published at the end of its own; after that it goes on with what it holds
+    # (counted as team_handover_late)
+    team_handover_wait_s: Annotated[float, Field(ge=0)] = 0.5
     # Where the base's odometry heading comes from (teamd.localize.OdomNoise.heading): the
     # TurtleBot3 firmware's IMU yaw, or the wheels (use_imu: false).
     odom_heading: Literal["imu", "wheels"] = "imu"
@@ -113,19 +119,13 @@ class AgentConfig(_Strict):
         default_factory=HardwareDevices, discriminator="kind"
     )
 
-    @model_validator(mode="after")
-    def _team_needs_turns(self) -> AgentConfig:
-        if self.estimator == "team" and self.mode != "tdma":
-            raise ValueError(
-                "estimator 'team' needs mode 'tdma': the joint filter is handed from mover to"
-                " mover, and in concurrent mode everyone moves at once"
-            )
-        if self.estimator == "team" and self.team_stop_round_s >= self.window_s - self.buffer_s:
-            raise ValueError(
-                f"team_stop_round_s {self.team_stop_round_s} leaves no time to drive in a"
-                f" {self.window_s} s window"
-            )
-        return self
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve_auto(cls, data: object) -> object:
+        # resolved here, so every reader of the config sees the estimator that runs
+        if isinstance(data, dict) and data.get("estimator", "auto") == "auto":
+            data = {**data, "estimator": "team" if data.get("mode", "tdma") == "tdma" else "ekf"}
+        return data
 
     @model_validator(mode="after")
     def _schedule_allowed(self) -> AgentConfig:
@@ -143,6 +143,24 @@ class AgentConfig(_Strict):
             )
         except ScheduleError as exc:
             raise ValueError(str(exc)) from exc
+        return self
+
+    @model_validator(mode="after")
+    def _team_needs_turns(self) -> AgentConfig:
+        if self.estimator == "team" and self.mode != "tdma":
+            raise ValueError(
+                "estimator 'team' needs mode 'tdma': the joint filter is handed from mover to"
+                " mover, and in concurrent mode everyone moves at once"
+            )
+        drive_s = self.window_s - self.buffer_s
+        if self.estimator == "team" and (
+            self.team_stop_round_s + self.team_handover_wait_s >= drive_s
+        ):
+            raise ValueError(
+                f"team_stop_round_s {self.team_stop_round_s} + team_handover_wait_s"
+                f" {self.team_handover_wait_s} leave no time to drive in a {self.window_s} s"
+                " window"
+            )
         return self
 
     @field_validator("initial_pose")

@@ -1,4 +1,4 @@
-"""Compiled kernels for the two per-message hot paths, with the pure code as the fallback.
+"""Compiled kernels for the per-message hot paths, with the pure code as the fallback.
 
 ``teamd._fastcore`` is a small C extension that setuptools builds at install time when a C
 compiler is present (``setup.py``; optional, so installing never fails for want of one). It
@@ -7,13 +7,18 @@ holds exact twins of
 * the 2-D ``wls`` trilateration of :func:`teamd.localize.trilaterate` (linear seed, weighted
   Gauss–Newton, mirror twins of flat anchor sets, F⁻¹ covariance; baselines spec §6.2), and
 * the beam tracing of :func:`teamd.grid.trace_scan` (the cells each beam crosses, Amanatides
-  & Woo 1987, occupied endpoints written last).
+  & Woo 1987, occupied endpoints written last), and
+* one range round of the joint team filter, :meth:`teamd.teamfilter.TeamFilter.update_ranges`
+  with the optimal gain (linearise, gate, iterated update, P − K (P Hᵀ)ᵀ).
 
 "Exact" means bit-identical results: the C code evaluates the same IEEE double expressions
 in the same order, without fused multiply-adds, and calls the same ``pow``/``math.hypot``/
-``math.fsum`` the Python code calls. Both kernels return ``None`` when the extension is not
-loaded, and :func:`wls2` also when it declines an input (anything the Python path would
-reject or handles in a branch kept only there); the caller then runs the Python path.
+``math.fsum`` the Python code calls. The team round is the exception: numpy runs its products
+in BLAS and its solve in LAPACK, in summation orders of their own, so the kernel agrees to
+rounding (~1e-15 relative), not to the bit. Every kernel returns ``None`` when the extension
+is not loaded, and :func:`wls2` and :func:`team_range_update` also when they decline an input
+(anything the Python path would reject or handles in a branch kept only there); the caller
+then runs the Python path.
 
 :data:`AVAILABLE` says whether the extension loaded. ``TEAMD_FASTCORE=0`` in the environment
 turns it off for the process (to time or check the Python path).
@@ -36,7 +41,15 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 CodeArray = npt.NDArray[np.uint8]
 
-__all__ = ["AVAILABLE", "MAX_ANCHORS", "Wls2Fix", "trace_cells", "wls2"]
+__all__ = [
+    "AVAILABLE",
+    "MAX_ANCHORS",
+    "TeamRound",
+    "Wls2Fix",
+    "team_range_update",
+    "trace_cells",
+    "wls2",
+]
 
 _RawWls2 = tuple[float, float, int, bool, bool, tuple[float, float] | None, int]
 
@@ -58,6 +71,21 @@ class _Kernels(Protocol):
     def trace_cells(
         self, u0: float, v0: float, du: object, dv: object, hit: object, /
     ) -> tuple[int, int, int, int, bytearray]: ...
+
+    def team_range_update(
+        self,
+        x: FloatArray,
+        P: FloatArray,
+        base: int,
+        peer_bases: list[int],
+        ranges: object,
+        sigmas: object,
+        offsets: object,
+        gate_chi2: float,
+        x_out: FloatArray,
+        P_out: FloatArray,
+        /,
+    ) -> tuple[int, int, int, bool] | None: ...
 
 
 def _load() -> _Kernels | None:
@@ -165,3 +193,50 @@ def trace_cells(
     cmin, rmin, height, width, buf = _ext.trace_cells(u0, v0, du_cells, dv_cells, hit)
     codes: CodeArray = np.frombuffer(buf, dtype=np.uint8).reshape(height, width)
     return cmin, rmin, codes
+
+
+class TeamRound(NamedTuple):
+    """What one range round of the team filter did: ranges ``used``, ``gated`` (innovation
+    above the gate) and ``dropped`` (unknown peer, non-finite or negative value); ``x`` (n,)
+    and ``P`` (n, n) the new mean and covariance, None when the state stays as it was."""
+
+    used: int
+    gated: int
+    dropped: int
+    x: FloatArray | None
+    P: FloatArray | None
+
+
+def team_range_update(
+    x: FloatArray,
+    P: FloatArray,
+    base: int,
+    peer_bases: list[int],
+    ranges_m: object,
+    sigmas_m: object,
+    offsets_xy: object,
+    gate_chi2: float,
+) -> TeamRound | None:
+    """One ``TeamFilter.update_ranges`` round (optimal gain) in C, or None.
+
+    ``x`` (n,) and ``P`` (n, n) C-contiguous float64, the joint mean and covariance (read,
+    never written); ``base`` the mover's first state; ``peer_bases`` one entry per range, the
+    peer's first state or -1 for a peer to drop (unknown, or the mover itself); ``ranges_m``,
+    ``sigmas_m`` (k,) m and ``offsets_xy`` None or (k, 2) m as float64 buffers or lists.
+    None means "run the Python path": the extension is missing, a shape, dtype or index is
+    not what the filter holds (the Python path raises naming it), more than
+    :data:`MAX_ANCHORS` ranges, or an innovation covariance that is not positive definite.
+    """
+    if not AVAILABLE or _ext is None:
+        return None
+    n = x.shape[0]
+    x_out, P_out = _empty(n), _empty((n, n))
+    raw = _ext.team_range_update(
+        x, P, base, peer_bases, ranges_m, sigmas_m, offsets_xy, gate_chi2, x_out, P_out
+    )
+    if raw is None:
+        return None
+    used, gated, dropped, updated = raw
+    if not updated:
+        return TeamRound(used, gated, dropped, None, None)
+    return TeamRound(used, gated, dropped, x_out, P_out)

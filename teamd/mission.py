@@ -54,7 +54,8 @@ class MissionSettings(BaseModel):
     duration_s: float | None = None
     speedup: float = Field(20.0, gt=0)
     mode: Literal["tdma", "concurrent"] = "tdma"
-    estimator: Literal["paper", "fix", "ekf", "team"] = "ekf"
+    # "auto": "team" in TDMA, "ekf" in concurrent mode (teamd.config.AgentConfig)
+    estimator: Literal["auto", "paper", "fix", "ekf", "team"] = "auto"
     lidar_rate_hz: float = Field(5.0, gt=0)
     seed: int = 0
     out_dir: Path = Path("teamd-out")

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from teamd import fastcore
 from teamd.errors import ConfigError, GeometryError
 from teamd.localize import OdometryLatch, OdomNoise, PoseEstimate, motion_step, wrap_angle
 
@@ -41,6 +42,7 @@ _ITERATIONS = 3
 # error by ~δ²/2r, under 2 mm for 5 cm at 1 m, against a 3 cm range σ
 _RELINEARISE_M = 0.05
 _XY = np.arange(2)
+_CHI2_999 = {1: 10.83, 2: 13.82, 3: 16.27}  # χ²(r) 99.9 % quantiles
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,7 +101,7 @@ class TeamFilter:
             self.P[i + 3, i + 3] = self.noise.gyro_bias_sigma_radps**2
             self.P[i + 4, i + 4] = self.noise.scale_sigma**2
         self.counters = dict.fromkeys(
-            ("predictions", "zupts", "rounds", "used", "gated", "dropped"), 0
+            ("predictions", "zupts", "rounds", "used", "gated", "dropped", "poses"), 0
         )
 
     # -- state ---------------------------------------------------------------------------------
@@ -190,6 +192,29 @@ class TeamFilter:
         zero for a stationary round. Rows with an unknown peer, a non-finite or negative range
         or sigma are dropped and counted; each remaining range is gated on its innovation
         against the joint prediction (an NLOS range is long)."""
+        if not consider_peers and fastcore.AVAILABLE:
+            # the same round in C (numpy's per-call overhead dominates at 5N = 20 states);
+            # None when it declines, and then the code below decides or raises
+            slot = self._slot
+            try:
+                base = STATE * slot[rid]
+                bases = [STATE * slot[p] if p in slot and p != rid else -1 for p in peers]
+            except (KeyError, TypeError):
+                bases = None
+            fast = None
+            if bases is not None:
+                fast = fastcore.team_range_update(
+                    self.x, self.P, base, bases, ranges_m, sigmas_m, offsets_xy, self.gate_chi2
+                )
+            if fast is not None:
+                c = self.counters
+                c["rounds"] += 1
+                c["dropped"] += fast.dropped
+                c["gated"] += fast.gated
+                c["used"] += fast.used
+                if fast.x is not None and fast.P is not None:
+                    self.x, self.P = fast.x, fast.P
+                return RoundResult(fast.used, fast.gated)
         r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
         s = np.asarray(sigmas_m, dtype=np.float64).reshape(-1)
         k = r.shape[0]
@@ -258,7 +283,7 @@ class TeamFilter:
         """The round linearised at ``x``: the state columns H touches (``nz``: the mover's and
         the peers' x, y), H on them, the predicted ranges, P Hᵀ and the innovation covariance
         S = H P Hᵀ + R."""
-        nz = np.concatenate(([i, i + 1], (cols[:, None] + _XY).ravel()))
+        nz = np.concatenate(([i, i + 1, i + 2], (cols[:, None] + _XY).ravel()))
         Hs, d = self._jacobian(x, i, cols, off)
         PH = self.P[:, nz] @ Hs.T
         S = Hs @ PH[nz]
@@ -268,19 +293,68 @@ class TeamFilter:
     def _jacobian(
         self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Ranges predicted at ``x`` and their Jacobian on the columns (mover x, y, then each
-        peer's x, y): (m, 2 + 2m)."""
+        """Ranges predicted at ``x`` and their Jacobian on the columns (mover x, y, θ, then each
+        peer's x, y): (m, 3 + 2m).
+
+        The offsets are the mover's odometry displacement turned into the team frame by its
+        heading (o = R(θ) Δ), so ∂r/∂θ = −u·(J o). Leaving that column out makes a moving
+        round look informative about the team's rotation, which ranges cannot observe: the
+        filter then grows overconfident in its heading and drifts (measured in the leapfrog
+        benchmark before this term: fusing moving rounds doubled the 50 m error)."""
         D = x[i : i + 2] - x[cols[:, None] + _XY] - off
         d = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
         U = D / d[:, None]
         m = cols.size
-        Hs = np.zeros((m, 2 + 2 * m))
+        Hs = np.zeros((m, 3 + 2 * m))
         Hs[:, :2] = U
-        # peer j's (x, y) in row j, columns 2 + 2j and 3 + 2j (flat indices of contiguous Hs)
+        Hs[:, 2] = U[:, 0] * off[:, 1] - U[:, 1] * off[:, 0]
+        # peer j's (x, y) in row j, columns 3 + 2j and 4 + 2j (flat indices of contiguous Hs)
         j = np.arange(m)
-        at = (j * (2 + 2 * m) + 2 + 2 * j)[:, None] + _XY
+        at = (j * (3 + 2 * m) + 3 + 2 * j)[:, None] + _XY
         Hs.reshape(-1)[at.ravel()] = -U.ravel()
         return Hs, d
+
+    # -- pose constraints (the LiDAR aid) --------------------------------------------------------
+
+    def update_pose_info(
+        self, rid: int, z_pose: npt.ArrayLike, info: npt.ArrayLike, min_info: float = 1e-6
+    ) -> int:
+        """Fuse a measurement of robot ``rid``'s (x_m, y_m, theta_rad) given as its information
+        matrix ``info`` (3, 3), which may be rank-deficient: a scan matched in a corridor fixes
+        the cross-track position and the heading, not the along-track one. Only the
+        eigen-directions with information above ``min_info`` are fused (H = Eᵀ, R = Λ⁻¹), and
+        they are gated together on χ²(rank) 99.9 %. Returns the rank fused; 0 when nothing
+        was informative, the input was not finite (counted ``dropped``) or the gate refused it
+        (counted ``gated``)."""
+        z = np.asarray(z_pose, dtype=np.float64).reshape(-1)
+        A = np.asarray(info, dtype=np.float64)
+        if z.shape != (3,) or A.shape != (3, 3):
+            raise GeometryError(f"pose measurement needs (3,) and (3, 3), got {z.shape}, {A.shape}")
+        if not (np.isfinite(z).all() and np.isfinite(A).all()):
+            self.counters["dropped"] += 1
+            return 0
+        i = self._base(rid)
+        lam, E = np.linalg.eigh(0.5 * (A + A.T))
+        keep = lam > min_info
+        r = int(keep.sum())
+        if r == 0:
+            return 0
+        H3, R = E[:, keep].T, np.diag(1.0 / lam[keep])
+        e = z - self.x[i : i + 3]
+        e[2] = wrap_angle(float(e[2]))
+        y = H3 @ e
+        PH = self.P[:, i : i + 3] @ H3.T
+        S = H3 @ PH[i : i + 3] + R
+        if float(y @ np.linalg.solve(S, y)) > _CHI2_999[r]:
+            self.counters["gated"] += 1
+            return 0
+        K = np.linalg.solve(S, PH.T).T
+        self.x += K @ y
+        P = self.P - K @ PH.T
+        self.P = 0.5 * (P + P.T)
+        self._wrap()
+        self.counters["poses"] += 1
+        return r
 
     # -- hand-over -------------------------------------------------------------------------------
 
@@ -333,6 +407,47 @@ class TeamFilter:
             self.P[:, i + j] = 0.0
             self.P[i + j, i + j] = var
             self.x[i + j] = v
+
+    def set_bias(self, rid: int, bias_radps: float, bias_var: float) -> None:
+        """Replace one robot's gyro bias with its own estimate (it measures the bias while it
+        stands, outside the joint filter), uncorrelated with the rest; its wheel scale stays
+        the joint filter's, which only the fixes of its own windows inform."""
+        if not (math.isfinite(bias_radps) and math.isfinite(bias_var)) or bias_var < 0:
+            raise GeometryError(
+                f"robot {rid}: gyro bias estimate must be finite, got {bias_radps}, {bias_var}"
+            )
+        j = self._base(rid) + 3
+        self.P[j, :] = 0.0
+        self.P[:, j] = 0.0
+        self.P[j, j] = bias_var
+        self.x[j] = bias_radps
+
+    def with_robots(
+        self,
+        poses: Mapping[int, tuple[float, float, float]],
+        covs: Mapping[int, npt.ArrayLike],
+    ) -> TeamFilter:
+        """This filter grown by the robots in ``poses`` (pose and (3, 3) covariance each, as
+        their marginals are known), uncorrelated with the others; the robots already here keep
+        their joint mean and covariance, cross-covariances included. Robots are never dropped:
+        a robot that left stands where it stopped (or is gone), and its estimate stays the
+        best the team has; rebuilding the whole state from marginals instead throws away
+        every correlation, which under liveliness flaps cost the team its accuracy."""
+        new = sorted(set(poses) - set(self.ids))
+        if set(covs) < set(new):
+            raise ConfigError("with_robots: every new robot needs a covariance")
+        ids = tuple(sorted(set(self.ids) | set(new)))
+        g = TeamFilter(
+            {r: poses[r] if r in new else (0.0, 0.0, 0.0) for r in ids},
+            {r: covs[r] if r in new else np.zeros((3, 3)) for r in ids},
+            self.noise,
+            self.gate_chi2,
+        )
+        old = np.concatenate([np.arange(g._base(r), g._base(r) + STATE) for r in self.ids])
+        g.x[old] = self.x
+        g.P[np.ix_(old, old)] = self.P
+        g.counters = self.counters
+        return g
 
     def set_pose(self, rid: int, pose: tuple[float, float, float], cov: npt.ArrayLike) -> None:
         """Replace one robot's pose (a re-initialised robot): uncorrelated with the rest."""

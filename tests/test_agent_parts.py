@@ -241,3 +241,46 @@ def test_agent_adopts_the_newest_team_state_and_counts_bad_ones() -> None:
     agent.team.update_ranges(1, [0, 2], [1.2, 1.2], [0.03, 0.03])
     assert agent.adopt_team_state(_state_msg(15.0))
     assert agent.team.counters["rounds"] == 1  # the filter's counters survive adoption
+
+
+async def test_a_mover_waits_for_its_predecessors_state_and_grows_it_keeping_correlations() -> None:
+    import asyncio
+
+    from teamd.tdma_clock import Slot
+
+    agent = _team_agent()
+    clock = agent.clock
+    agent.alive = {0, 1, 2, 3}
+    assert agent.adopt_team_state(_state_msg(10.0, ids=(0, 1, 2)))
+    held = agent.team
+    assert held is not None
+    held.P[0, 5] = held.P[5, 0] = 3e-5  # a correlation between robots 0 and 1 to keep
+    assert agent.adopt_team_state(_state_msg(12.0, ids=(0, 1, 2)))  # newer, same robots
+    agent.team.P[0, 5] = agent.team.P[5, 0] = 3e-5  # type: ignore[union-attr]
+    agent.neighbours.update(_pose(3, 7.0, 0.5), 12.0)
+    slot = Slot(owner=1, start_s=20.0, end_s=25.0, buffer_start_s=24.7, k=4)
+    await clock.set(20.0)
+    begin = asyncio.create_task(agent._team_begin(slot))
+    await asyncio.wait_for(clock.wait_sleepers(1), 5.0)  # waiting for the hand-over
+    assert not begin.done()
+    # the predecessor's state of its window (after 15 s) arrives: the window begins
+    assert agent.adopt_team_state(_state_msg(19.6, ids=(0, 1, 2)))
+    agent.team.P[0, 5] = agent.team.P[5, 0] = 3e-5  # type: ignore[union-attr]
+    await asyncio.wait_for(begin, 5.0)
+    f = agent.team
+    assert f is not None
+    assert f.ids == (0, 1, 2, 3)
+    assert f.pose(3).x_m == pytest.approx(7.0)
+    assert f.P[0, 5] == 3e-5
+    assert agent.counters.team_handover_late == 0
+    assert agent.counters.team_rebuilds == 1
+    agent._team_me = None
+    # a predecessor that never publishes costs team_handover_wait_s (0.5 s), then it goes on
+    slot2 = Slot(owner=1, start_s=40.0, end_s=45.0, buffer_start_s=44.7, k=8)
+    await clock.set(40.0)
+    begin = asyncio.create_task(agent._team_begin(slot2))
+    await asyncio.wait_for(clock.wait_sleepers(1), 5.0)
+    await clock.advance(0.6)
+    await asyncio.wait_for(begin, 5.0)
+    assert agent.counters.team_handover_late == 1
+    assert agent.team is f

@@ -7,6 +7,7 @@ flags, errors and cell sets and numbers equal to 1e-9.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import shutil
@@ -26,6 +27,7 @@ from teamd import fastcore, grid
 from teamd.errors import GeometryError
 from teamd.grid import OccupancyGrid, ScanCells, trace_scan
 from teamd.localize import Fix, trilaterate
+from teamd.teamfilter import STATE, RoundResult, TeamFilter
 
 
 def _compiler() -> str | None:
@@ -55,6 +57,8 @@ def _outcome(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
 def test_kernel_is_built_where_a_compiler_exists() -> None:
     if _compiler() is None:
         pytest.skip("no C compiler on this machine: the Python paths are the ones in use")
+    if os.environ.get("TEAMD_FASTCORE", "1").strip().lower() in {"0", "false", "no", "off"}:
+        pytest.skip("TEAMD_FASTCORE turns the kernel off for this run")
     assert fastcore.AVAILABLE, "a C compiler exists but teamd._fastcore did not build or load"
     assert fastcore.MAX_ANCHORS == 64
 
@@ -450,3 +454,165 @@ def test_kernel_input_errors_name_the_problem() -> None:
     assert codes is not None
     np.testing.assert_array_equal(codes, [[0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 0]])
     assert codes.flags.writeable
+
+
+# --------------------------------------------------------------------------------------------
+# Kernel 3: one range round of the joint team filter
+# --------------------------------------------------------------------------------------------
+
+
+def _team(n: int, rng: np.random.Generator, spread: float = 0.05) -> TeamFilter:
+    """A team of n robots with correlated poses, biases and scales (as after some rounds)."""
+    poses = {
+        r: (float(rng.uniform(-8, 8)), float(rng.uniform(-8, 8)), float(rng.uniform(-3, 3)))
+        for r in range(n)
+    }
+    f = TeamFilter(poses, {r: np.diag([1e-3, 1e-3, 1e-4]) for r in range(n)})
+    A = rng.normal(0.0, spread, (STATE * n, STATE * n))
+    f.P = f.P + A @ A.T / (STATE * n)
+    return f
+
+
+def _assert_same_round(
+    f: TeamFilter, args: tuple[Any, ...], consider: bool = False
+) -> tuple[RoundResult, RoundResult]:
+    """The round on both paths from copies of ``f``: same result, counters, state."""
+    ref_f = copy.deepcopy(f)
+    ref = _outcome(_reference, ref_f.update_ranges, *args, consider_peers=consider)
+    fast = _outcome(f.update_ranges, *args, consider_peers=consider)
+    if isinstance(ref, GeometryError):
+        assert isinstance(fast, GeometryError)
+        assert str(fast) == str(ref)
+    else:
+        assert fast == ref
+    assert f.counters == ref_f.counters
+    scale = float(np.max(np.abs(ref_f.P[np.isfinite(ref_f.P)])))
+    np.testing.assert_allclose(f.x, ref_f.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(f.P, ref_f.P, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_array_equal(f.P, f.P.T)
+    return fast, ref
+
+
+@st.composite
+def _rounds(draw: st.DrawFn) -> tuple[TeamFilter, tuple[Any, ...]]:
+    n = draw(st.integers(2, 16))
+    k = draw(st.integers(1, 10))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    f = _team(n, rng, draw(st.sampled_from([0.0, 0.05, 0.3])))
+    me = int(rng.integers(n))
+    # peers: mostly team members, some the mover itself or robots not in the team
+    peers = [int(p) for p in rng.integers(0, n, k)]
+    for j in np.flatnonzero(rng.random(k) < 0.15):
+        peers[j] = int(rng.choice([-1, n, me]))
+    error_m = draw(st.sampled_from([0.01, 0.3]))  # 0.3 m: steps > 5 cm relinearise
+    truth = f.x.reshape(n, STATE)[:, :2] + rng.normal(0.0, error_m, (n, 2))
+    moving = draw(st.booleans())
+    off = rng.normal(0.0, 0.5, (k, 2)) if moving else np.zeros((k, 2))
+    far = np.array([truth[p] if 0 <= p < n else (0.0, 0.0) for p in peers])
+    sig = rng.uniform(0.01, 0.1, k)
+    ranges = np.linalg.norm(truth[me] - far - off, axis=1) + rng.normal(0.0, 1.0, k) * sig
+    nlos = rng.random(k) < draw(st.sampled_from([0.0, 0.3, 1.0]))
+    ranges[nlos] += rng.uniform(0.5, 5.0, int(nlos.sum()))  # long: the gate refuses them
+    bad = rng.random(k) < 0.1
+    ranges[bad] = rng.choice([math.nan, -1.0, math.inf], int(bad.sum()))
+    if draw(st.booleans()):
+        sig[rng.random(k) < 0.1] = 0.0
+    return f, (me, peers, ranges, sig, off if moving else None)
+
+
+@needs_kernel
+@given(_rounds())
+def test_team_round_matches_python(problem: tuple[TeamFilter, tuple[Any, ...]]) -> None:
+    f, args = problem
+    me, peers, ranges, sig, offsets = args
+    bases = [STATE * p if 0 <= p < len(f.ids) and p != me else -1 for p in peers]
+    raw = fastcore.team_range_update(f.x, f.P, STATE * me, bases, ranges, sig, offsets, 10.83)
+    assert raw is not None, "the kernel declined a well-formed round"
+    _assert_same_round(f, args)
+    # a second round from the updated state: the hand-over keeps agreeing
+    _assert_same_round(f, args)
+
+
+@needs_kernel
+def test_team_round_gates_and_relinearises_as_python() -> None:
+    rng = np.random.default_rng(11)
+    f = _team(6, rng)
+    truth = f.x.reshape(6, STATE)[:, :2].copy()
+    # the mover is 0.4 m off with a prior that admits it: steps > 5 cm relinearise
+    f.x[0:2] += 0.4
+    f.P[0, 0] += 0.25
+    f.P[1, 1] += 0.25
+    peers = [1, 2, 3, 4, 5]
+    off = rng.normal(0.0, 0.3, (5, 2))
+    r = np.linalg.norm(truth[0] - truth[peers] - off, axis=1)
+    r[2] += 4.0  # NLOS
+    before = f.x[:2].copy()
+    fast, _ = _assert_same_round(f, (0, peers, r, np.full(5, 0.03), off))
+    assert fast == RoundResult(4, 1)
+    assert np.max(np.abs(f.x[:2] - before)) > 0.3
+    np.testing.assert_allclose(f.x[:2], truth[0], atol=0.02)
+
+
+@needs_kernel
+def test_team_round_declines_what_python_decides() -> None:
+    rng = np.random.default_rng(5)
+    f = _team(4, rng)
+    x, P = f.x, f.P
+    r = np.hypot(x[0] - x[[5, 10]], x[1] - x[[6, 11]])
+    s, off = np.array([0.03, 0.03]), np.zeros((2, 2))
+    good = fastcore.team_range_update(x, P, 0, [5, 10], r, s, off, 10.83)
+    assert good is not None
+    assert good.x is not None
+    declined = [
+        (x, P, 0, [5, 10], r, s[:1], off, 10.83),  # sigmas shorter than ranges
+        (x, P, 0, [5, 10], r, s, off[:1], 10.83),  # offsets not (k, 2)
+        (x, P, 0, [5, 10], r, s, np.zeros((2, 3)), 10.83),
+        (x, P, 0, [5, 10], r[:, None], s, off, 10.83),  # 2-D ranges
+        (x, P, 0, [5, 10], r.astype(np.float32), s, off, 10.83),  # another dtype
+        (x, P, 0, [5], r, s, off, 10.83),  # peers and ranges disagree
+        (x, P, 0, (5, 10), r, s, off, 10.83),  # peer bases not a list
+        (x, P, 18, [5, 10], r, s, off, 10.83),  # mover block outside the state
+        (x, P, 0, [5, 19], r, s, off, 10.83),  # peer block outside the state
+        (x[:-1], P, 0, [5, 10], r, s, off, 10.83),  # mean and covariance disagree
+        (x, np.asfortranarray(P + 0.01 * np.eye(20)[::-1]), 0, [5, 10], r, s, off, 10.83),
+        (x, P, 0, [5] * 65, np.ones(65), np.ones(65), None, 10.83),  # > MAX_ANCHORS
+    ]
+    for args in declined:
+        assert fastcore.team_range_update(*args) is None, args
+    # through the filter: the Python path raises or decides exactly as before
+    for args in [
+        (0, [1, 2], r, s[:1], off),
+        (0, [1, 2], r, s, np.zeros((3, 2))),
+        (9, [1, 2], r, s, off),
+        (0, [1, 2], r[:, None], s, off),
+        (0, [1, 2], r.astype(np.float32), s.astype(np.float32), off),
+        (0, [1, 2, 3], [2.0, 3.0, 2.5], [0.03] * 3, [(0.1, 0.0)] * 3),  # lists
+        (0, [1] * 65, np.full(65, 2.0), np.full(65, 0.03), None),
+    ]:
+        _assert_same_round(f, args)
+    for fn in (f.update_ranges, lambda *a: _reference(f.update_ranges, *a)):
+        with pytest.raises(TypeError, match="unhashable"):
+            fn(0, [1, [2]], r, s, off)
+    # the consider (Schmidt) update stays in Python, and agrees with itself
+    _assert_same_round(f, (0, [1, 2], r, s, off), consider=True)
+
+
+@needs_kernel
+def test_team_round_with_a_broken_covariance_is_left_to_python() -> None:
+    f = TeamFilter({0: (0.0, 0.0, 0.0), 1: (3.0, 0.0, 0.0), 2: (0.0, 3.0, 0.0)},
+                   dict.fromkeys(range(3), np.eye(3) * 1e-4))  # fmt: skip
+    # an indefinite prior (x, y of the mover): S has a positive diagonal, so both ranges pass
+    # the gate, but it is not positive definite; numpy's solve decides such a round
+    f.P[0, 0] = f.P[1, 1] = 0.5
+    f.P[0, 1] = f.P[1, 0] = 1.0
+    r, s = np.array([3.0, 3.0]), np.array([0.03, 0.03])
+    assert fastcore.team_range_update(f.x, f.P, 0, [5, 10], r, s, None, 10.83) is None
+    fast, _ = _assert_same_round(f, (0, [1, 2], r, s, None))
+    assert fast.used == 2
+    r, s = np.array([2.0, 3.0]), np.array([0.03, 0.03])
+    g = _team(3, np.random.default_rng(8))
+    g.P[7, 3] = g.P[3, 7] = math.inf  # a non-finite result keeps the state on both paths
+    x0 = g.x.copy()
+    fast, _ = _assert_same_round(g, (0, [1, 2], r, s, None))
+    assert fast.used == 0
+    np.testing.assert_array_equal(g.x, x0)

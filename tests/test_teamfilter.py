@@ -161,3 +161,82 @@ def test_state_round_trips_and_bad_state_is_named() -> None:
         TeamFilter.from_state(ids, np.full_like(x, math.nan), P)
     with pytest.raises(GeometryError, match="sorted"):
         TeamFilter.from_state((1, 0, 2, 3), x, P)
+
+
+@given(
+    st.floats(-20.0, 20.0), st.floats(-20.0, 20.0), st.floats(-math.pi, math.pi),
+    st.floats(-0.5, 0.5), st.floats(-0.5, 0.5),
+)  # fmt: skip
+def test_a_moving_round_tells_nothing_about_the_team_rotation(
+    mx: float, my: float, th: float, ox: float, oy: float
+) -> None:
+    """Ranges only fix the team up to a rigid motion. The virtual-anchor offset is the mover's
+    displacement turned by its heading, so the range Jacobian has a heading term; without it
+    (as before) a moving round claimed to observe the team's rotation and the filter drifted:
+    with it, H times the rotation direction vanishes, and a round cannot change the gauge."""
+    f = _square()
+    f.set_pose(0, (mx, my, th), np.diag([1e-4, 1e-4, 1e-6]))
+    cols = np.array([STATE * 1, STATE * 2, STATE * 3])
+    off = np.array([[ox, oy]] * 3)
+    Hs, _ = f._jacobian(f.x, 0, cols, off)
+    # an infinitesimal rotation of the team about the origin, and a translation
+    rot = np.concatenate([[-f.x[1], f.x[0], 1.0]] + [[-f.x[c + 1], f.x[c]] for c in cols])
+    shift = np.concatenate([[1.0, 0.0, 0.0]] + [[1.0, 0.0]] * 3)
+    scale = max(1.0, float(np.max(np.abs(rot))))
+    assert np.max(np.abs(Hs @ rot)) <= 1e-9 * scale
+    assert np.max(np.abs(Hs @ shift)) <= 1e-12
+
+
+def test_with_robots_keeps_the_correlations_of_the_robots_it_had() -> None:
+    f = _square(0.05)
+    f.update_ranges(0, [1, 2, 3], [4.02, 3.99, 5.66], [0.03] * 3)
+    before = f.cross_cov(0, 1)
+    assert np.max(np.abs(before)) > 1e-5  # the round correlated robots 0 and 1
+    g = f.with_robots({7: (8.0, 0.0, 0.5)}, {7: np.diag([0.1, 0.2, 0.3])})
+    assert g.ids == (0, 1, 2, 3, 7)
+    np.testing.assert_array_equal(g.cross_cov(0, 1), before)
+    np.testing.assert_array_equal(g.pose(3).covariance, f.pose(3).covariance)
+    assert g.pose(7).x_m == 8.0
+    assert g.pose(7).covariance[1, 1] == pytest.approx(0.2)
+    assert np.max(np.abs(g.cross_cov(7, 0))) == 0.0  # the newcomer: uncorrelated
+    assert g.counters is f.counters  # counting goes on
+    with pytest.raises(ConfigError, match="covariance"):
+        f.with_robots({8: (0.0, 0.0, 0.0)}, {})
+
+
+def test_set_bias_replaces_the_bias_and_keeps_the_scale() -> None:
+    f = _square()
+    f.x[4] = 0.007
+    f.P[4, 0] = f.P[0, 4] = 1e-6
+    f.set_bias(0, 2e-3, 1e-8)
+    assert (f.bias(0), f.scale(0), f.P[3, 3]) == (2e-3, 0.007, 1e-8)
+    assert f.P[4, 0] == 1e-6
+    assert np.all(f.P[3, np.arange(f.x.size) != 3] == 0.0)
+    with pytest.raises(GeometryError, match="finite"):
+        f.set_bias(0, math.nan, 1e-8)
+
+
+def test_a_corridor_scan_constraint_moves_only_what_it_constrains() -> None:
+    # a corridor along x: the scan match fixes y and the heading, nothing along the corridor
+    f = _square(0.1)
+    x0 = f.pose(0)
+    info = np.diag([0.0, 1.0 / 0.01**2, 1.0 / 0.002**2])
+    z = (x0.x_m + 5.0, x0.y_m + 0.2, x0.theta_rad + 0.002)  # along-track garbage: ignored
+    assert f.update_pose_info(0, z, info) == 2
+    p = f.pose(0)
+    assert p.x_m == pytest.approx(x0.x_m, abs=1e-6)
+    assert p.y_m == pytest.approx(x0.y_m + 0.2, abs=0.002)
+    # heading: prior σ 1 mrad against the scan's 2 mrad, weighted 4:1
+    assert p.theta_rad == pytest.approx(x0.theta_rad + 0.002 / 5.0, abs=1e-6)
+    assert p.covariance[1, 1] < 0.011**2
+    assert p.covariance[0, 0] == pytest.approx(0.01)
+    # far outside the claimed precision: gated, counted, nothing moves
+    assert f.update_pose_info(0, (p.x_m, p.y_m + 3.0, p.theta_rad), info) == 0
+    assert f.pose(0).y_m == p.y_m
+    assert f.counters["gated"] == 1
+    assert f.update_pose_info(0, (math.nan, 0.0, 0.0), info) == 0
+    assert f.counters["dropped"] == 1
+    assert f.counters["poses"] == 1
+    assert f.update_pose_info(0, z, np.zeros((3, 3))) == 0  # nothing informative
+    with pytest.raises(GeometryError, match="3, 3"):
+        f.update_pose_info(0, z, np.eye(2))

@@ -28,10 +28,12 @@ from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
+from scipy.stats import chi2
 
 from teamd.errors import ConfigError
 from teamd.localize import (
     Localizer,
+    OdomNoise,
     PoseEstimate,
     anchor_at_instant,
     average_ranges,
@@ -52,12 +54,55 @@ __all__ = [
     "SmootherObserver",
     "StopObserver",
     "drift_params",
+    "matched_noise",
+    "nees_mc_band",
     "run_leapfrog",
 ]
 
 FloatArray = npt.NDArray[np.float64]
 
 _CHI2_2_95 = 5.991  # χ²(2) 95 % quantile: a single 2-D NEES sample's bound
+
+
+def matched_noise(params: SimParams) -> OdomNoise:
+    """The motion model that states exactly what the simulator does with ``params`` (IMU
+    heading): wheel-travel noise along the heading only (so nothing across, no drift), the
+    gyro's rate noise, no turn-proportional error (the simulated gyro has no scale-factor
+    error), a constant gyro bias and the wheel-scale spread. :class:`OdomNoise`'s defaults are
+    more cautious, for hardware (a MEMS gyro's scale factor is good to a few per cent); a NEES
+    check must use this one, or it measures the caution instead of the filter."""
+    if params.odom_heading != "imu":
+        raise ConfigError("matched_noise models the IMU heading only")
+    bias = math.hypot(params.gyro_bias_radps, params.gyro_bias_sigma_radps)
+    return OdomNoise(
+        along_var_per_m=params.odom_noise_var_m2 / 2.0,
+        across_var_per_m=0.0,
+        turn_var_per_rad=0.0,
+        drift_var_per_m=0.0,
+        scale_sigma=max(params.wheel_scale_error_sigma, abs(params.wheel_scale_error), 1e-4),
+        gyro_bias_sigma_radps=max(bias, 1e-5),
+        gyro_noise_radps=params.gyro_noise_radps_rt_hz,
+        bias_walk_radps=1e-7,
+    )
+
+
+def nees_mc_band(
+    nees_runs: npt.ArrayLike, dof: int = 2, level: float = 0.95
+) -> tuple[FloatArray, float, float, float]:
+    """The Monte-Carlo NEES test (Bar-Shalom, Li & Kirubarajan 2001, §5.4.2): ``nees_runs``
+    (M runs, T instants) of one quantity's NEES; at each instant the mean over the M runs is
+    χ²(M·dof)/M-distributed for a consistent filter. Returns (mean over runs (T,), the two-
+    sided ``level`` band's low and high, the fraction of instants inside the band: near
+    ``level`` when consistent, low when the filter is over- or under-confident)."""
+    E = np.asarray(nees_runs, dtype=np.float64)
+    if E.ndim != 2 or E.shape[0] < 1 or E.shape[1] < 1:
+        raise ConfigError(f"nees_runs must be (runs, instants), got shape {E.shape}")
+    m = E.shape[0]
+    a = (1.0 - level) / 2.0
+    lo, hi = (float(v) / m for v in chi2.ppf([a, 1.0 - a], m * dof))
+    mean = E.mean(axis=0)
+    inside = float(np.mean((mean >= lo) & (mean <= hi)))
+    return mean, lo, hi, inside
 
 
 def drift_params(**overrides: object) -> SimParams:
@@ -96,8 +141,8 @@ class LeapfrogConfig:
     hop_timeout_s: float = 120.0
     # all robots stand still first, as after power-up, so each measures its own gyro bias
     warmup_s: float = 10.0
-    # estimator "team": fuse the rounds taken while driving too (measured worse: see README)
-    team_moving_rounds: bool = False
+    # estimator "team": fuse the rounds taken while driving too (False: only the standing round)
+    team_moving_rounds: bool = True
     # the estimators' per-sample UWB sigma (AgentConfig.uwb_sigma_m), floor of a burst's spread
     range_sigma_m: float = 0.1
     world_seed: int = 0
