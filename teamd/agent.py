@@ -44,8 +44,10 @@ from teamd.localize import (
     odom_displacement,
     select_anchors,
     trilaterate,
+    wrap_angle,
 )
 from teamd.mesh import Mesh, Overflow, Query
+from teamd.scanaid import ScanAligner, without_along_track
 from teamd.tdma_clock import Clock, ScheduleLimits, Slot, TdmaSchedule, TdmaTimer
 from teamd.teamfilter import TeamFilter, TeamMember
 from teamd.teaminit import RangeMatrix, heading_and_handedness
@@ -231,6 +233,8 @@ class AgentCounters:
     scans_before_init: int = 0
     unknown_robots: int = 0
     poses_not_alive: int = 0  # pose reports from robots without a liveliness token, ignored
+    lidar_aid_matches: int = 0  # scans matched to the own map (lidar_aid_hz)
+    lidar_aid_fused: int = 0  # of them, constraints the joint filter took
     poses_sent: int = 0
     tiles_sent: int = 0
     queries_served: int = 0
@@ -282,6 +286,10 @@ class Agent:
         self._team_me: TeamMember | None = None  # set during this robot's own window
         self._team_news = asyncio.Event()  # a newer joint state was adopted
         self._range_s = 0.5  # the last range's duration: a team round must end in the window
+        self._aligner = (
+            ScanAligner() if self.uses_team and config.lidar_aid_hz > 0 else None
+        )  # the LiDAR aid: scans matched to the own map while driving
+        self._aid_next_s = -math.inf
         self.localizer = Localizer(
             pose0,
             estimator="ekf" if self.uses_team else config.estimator,
@@ -1042,6 +1050,8 @@ class Agent:
             if pose is None:
                 self.counters.scans_unsynced += 1
                 continue
+            if self._aligner is not None and self._team_me is not None and self.moving:
+                pose = self._lidar_aid(scan, pose)
             if self._redundant(pose):
                 self.counters.scans_skipped_static += 1
                 continue
@@ -1050,6 +1060,34 @@ class Agent:
             )
             self._last_integrated = pose
             self.counters.scans_integrated += 1
+
+    def _lidar_aid(
+        self, scan: Scan, pose: tuple[float, float, float]
+    ) -> tuple[float, float, float]:
+        """Match the scan to this robot's own map before it joins it (teamd.scanaid) and fuse
+        the walls' cross-track/heading constraint into the joint filter. The constraint holds
+        at the scan's time; the estimate's own motion since then carries it to now. Returns
+        the pose to integrate the scan at."""
+        now = self.clock.now()
+        if now < self._aid_next_s or self.team is None:
+            return pose
+        self._aid_next_s = now + 1.0 / self.config.lidar_aid_hz
+        assert self._aligner is not None
+        c = self._aligner.match(
+            self.grid, pose, scan.ranges_m, scan.angles_rad, scan.max_range_m, scan.min_range_m
+        )
+        self.counters.lidar_aid_matches += 1
+        if c is None:
+            return pose
+        p = self.pose
+        moved = (p.x_m - pose[0], p.y_m - pose[1], wrap_angle(p.theta_rad - pose[2]))
+        z = (c.pose[0] + moved[0], c.pose[1] + moved[1], c.pose[2] + moved[2])
+        info = without_along_track(c.info, pose[2])
+        if self.team.update_pose_info(self.id, z, info, self._aligner.settings.min_info):
+            self.counters.lidar_aid_fused += 1
+            self._take_team_pose(now)
+            return (float(c.pose[0]), float(c.pose[1]), float(c.pose[2]))
+        return pose
 
     def _redundant(self, pose: tuple[float, float, float]) -> bool:
         """A scan from where the last one was integrated adds little but moving robots' shadows."""

@@ -83,6 +83,9 @@ def sim(
     lidar_hz: Annotated[float, typer.Option(help="LiDAR rate in Hz (paper: 5, throttled 0.1)")] = (
         5.0
     ),
+    lidar_aid: Annotated[
+        float, typer.Option(help="team: match scans to the own map at this rate (Hz); 0 = off")
+    ] = 0.0,
     seed: Annotated[int, typer.Option(help="Seed of the world and the sensor noise.")] = 0,
     out: Annotated[Path, typer.Option(help="Output directory.")] = Path("teamd-out"),
     hil: Annotated[
@@ -106,6 +109,7 @@ def sim(
         mode=m,
         estimator=estimator,
         lidar_rate_hz=lidar_hz,
+        lidar_aid_hz=lidar_aid,
         seed=seed,
         out_dir=out,
         hil_robots=hil,

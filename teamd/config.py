@@ -85,6 +85,9 @@ class AgentConfig(_Strict):
     # its predecessor published at the end of its own; after that it goes on with what it holds
     # (counted as team_handover_late)
     team_handover_wait_s: Annotated[float, Field(ge=0)] = 0.5
+    # estimator "team": match the mover's scans to its own map (teamd.scanaid) at most this
+    # often and fuse the cross-track/heading constraint into the joint filter; 0 = off
+    lidar_aid_hz: Annotated[float, Field(ge=0, le=20)] = 0.0
     # Where the base's odometry heading comes from (teamd.localize.OdomNoise.heading): the
     # TurtleBot3 firmware's IMU yaw, or the wheels (use_imu: false).
     odom_heading: Literal["imu", "wheels"] = "imu"

@@ -57,6 +57,8 @@ class MissionSettings(BaseModel):
     # "auto": "team" in TDMA, "ekf" in concurrent mode (teamd.config.AgentConfig)
     estimator: Literal["auto", "paper", "fix", "ekf", "team"] = "auto"
     lidar_rate_hz: float = Field(5.0, gt=0)
+    # estimator "team": scans matched to the own map at most this often (AgentConfig); 0 = off
+    lidar_aid_hz: float = Field(0.0, ge=0)
     seed: int = 0
     out_dir: Path = Path("teamd-out")
     hil_robots: int = Field(0, ge=0)
@@ -305,6 +307,7 @@ async def mission(s: MissionSettings) -> MissionResult:
                 mode=s.mode,
                 window_s=s.window_s,
                 estimator=s.estimator,
+                lidar_aid_hz=s.lidar_aid_hz,
                 odom_heading=params.odom_heading,
                 initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
                 initial_heading_known=s.init == "known",

@@ -66,7 +66,14 @@ from scipy import ndimage
 from teamd.errors import ConfigError, GeometryError
 from teamd.grid import OccupancyGrid
 
-__all__ = ["DROP_REASONS", "ScanAidSettings", "ScanAligner", "ScanConstraint", "match_scan"]
+__all__ = [
+    "DROP_REASONS",
+    "ScanAidSettings",
+    "ScanAligner",
+    "ScanConstraint",
+    "match_scan",
+    "without_along_track",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -539,3 +546,19 @@ class ScanAligner:
             self.settings,
             self.counters,
         )
+
+
+def without_along_track(info: npt.ArrayLike, heading_rad: float) -> FloatArray:
+    """``info`` (3, 3) of a pose with the along-track direction (the robot's heading) taken
+    out: P infoP with P = I − a aᵀ, a = (cos θ, sin θ, 0). Matching to the robot's own map is
+    self-referential along the track: the map there was drawn where the robot thought it was,
+    so an along-track constraint holds the estimate to its own past error and fights the UWB
+    fixes (measured: the corridor mission's along-track error grew from 1.4 cm to 21 cm with
+    it). Across the track and in heading the walls are what they are."""
+    A = np.asarray(info, dtype=np.float64)
+    if A.shape != (3, 3):
+        raise GeometryError(f"info must be (3, 3), got {A.shape}")
+    a = np.array([math.cos(heading_rad), math.sin(heading_rad), 0.0])
+    P = np.eye(3) - np.outer(a, a)
+    out: FloatArray = P @ A @ P
+    return 0.5 * (out + out.T)

@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pytest
 
-from teamd.config import SinkConfig
+from teamd.config import AgentConfig, SinkConfig
 from teamd.mapio import read_map_server
 from teamd.mesh import Mesh, loopback_settings
 from teamd.mission import MissionSettings, mission
@@ -114,21 +114,44 @@ async def test_four_agents_and_a_sink_localise_and_map(world: str, tmp_path: Pat
 
 @pytest.mark.slow
 async def test_the_team_filter_travels_with_the_turn_and_localises(tmp_path: Path) -> None:
-    """estimator "team": each mover continues the joint filter the previous one published.
+    """estimator "team" (the TDMA default): each mover continues the joint filter the previous
+    one published, fusing every round of its window, moving or standing.
 
-    Measured (corridor, 120 simulated s at 10x): RMSE 0.018 m, max 0.049 m, 6 standing rounds
-    fused per robot; the per-robot EKF on the same run: RMSE 0.067 m, max 0.150 m."""
+    Measured (corridor, 120 simulated s at 10x): RMSE 0.021 m, max 0.049 m, 17 rounds fused
+    per robot, one late hand-over (the very first window); the per-robot EKF on the same run:
+    RMSE 0.067 m, max 0.150 m."""
     settings = MissionSettings(
         world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
-        progress=False, write_logs=False, estimator="team",
+        progress=False, write_logs=False,
     )  # fmt: skip
     m = (await mission(settings)).metrics
     assert m["localization"]["overall"]["rmse_m"] < 0.06, m["localization"]["overall"]
     for rid in ("0", "1", "2", "3"):
         c = _dig(m, "agents", rid, "counters")
         assert m["localization"][rid]["max_m"] < 0.2, (rid, m["localization"][rid])
-        assert c["team_rounds"] >= 4, (rid, c)
+        assert c["team_rounds"] >= 10, (rid, c)
+        assert c["team_handover_late"] <= 2, (rid, c)
         assert c["team_states_adopted"] >= 10, (rid, c)
         assert c["team_states_bad"] == 0, (rid, c)
     # one robot built the first joint state; everyone else continued it
     assert sum(_dig(m, "agents", r, "counters", "team_rebuilds") for r in "0123") == 1
+
+
+@pytest.mark.slow
+async def test_the_lidar_aid_fuses_wall_constraints_and_is_off_by_default(tmp_path: Path) -> None:
+    """lidar_aid_hz > 0: the mover's scans are matched to its own map and the cross-track and
+    heading constraint goes into the joint filter. Measured not to pay here (README): in the
+    corridor (300 s at 10x) it takes the RMSE from 0.021 m to 0.127 m, for 5 ms CPU a match,
+    because the own map is drawn from the team's own estimates. This run checks that it runs
+    (constraints fused, few gated) and stays bounded."""
+    settings = MissionSettings(
+        world="corridor", robots=4, duration_s=80.0, speedup=10.0, out_dir=tmp_path,
+        progress=False, write_logs=False, lidar_aid_hz=2.0,
+    )  # fmt: skip
+    m = (await mission(settings)).metrics
+    for rid in ("0", "1", "2", "3"):
+        c = _dig(m, "agents", rid, "counters")
+        assert c["lidar_aid_matches"] >= 10, (rid, c)
+        assert c["lidar_aid_fused"] >= 0.8 * c["lidar_aid_matches"], (rid, c)
+        assert m["localization"][rid]["max_m"] < 0.5, (rid, m["localization"][rid])
+    assert AgentConfig(robot_id=0).lidar_aid_hz == 0.0

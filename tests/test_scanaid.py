@@ -14,7 +14,13 @@ from hypothesis import strategies as st
 
 from teamd.errors import ConfigError, GeometryError
 from teamd.grid import OccupancyGrid
-from teamd.scanaid import DROP_REASONS, ScanAidSettings, ScanAligner, match_scan
+from teamd.scanaid import (
+    DROP_REASONS,
+    ScanAidSettings,
+    ScanAligner,
+    match_scan,
+    without_along_track,
+)
 from teamd.sim.world import RobotStart, Scenario, World, load_world
 from teamd.teamfilter import TeamFilter
 
@@ -290,3 +296,25 @@ def test_nees_of_kept_directions_is_near_their_rank() -> None:
     )
     naive_nees, _, _ = _nees(1, 25, naive)
     assert naive_nees > 10 * nees  # what the inflation is for
+
+
+@settings(max_examples=50, deadline=None, derandomize=True)
+@given(st.floats(-math.pi, math.pi), st.floats(0.1, 1e4), st.floats(0.1, 1e4), st.floats(0.1, 1e4))
+def test_without_along_track_leaves_nothing_along_the_heading(
+    th: float, a: float, b: float, c: float
+) -> None:
+    rng = np.random.default_rng(int(1e3 * (th + 4.0)))
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    info = Q @ np.diag([a, b, c]) @ Q.T
+    out = without_along_track(info, th)
+    along = np.array([math.cos(th), math.sin(th), 0.0])
+    across = np.array([-math.sin(th), math.cos(th), 0.0])
+    heading = np.array([0.0, 0.0, 1.0])
+    scale = max(a, b, c)
+    assert abs(along @ out @ along) <= 1e-9 * scale
+    assert np.max(np.abs(out @ along)) <= 1e-9 * scale
+    # across the track and in heading the information is the input's
+    for u in (across, heading):
+        assert u @ out @ u == pytest.approx(u @ info @ u, rel=1e-9, abs=1e-9 * scale)
+    with pytest.raises(GeometryError, match="3, 3"):
+        without_along_track(np.eye(2), th)
