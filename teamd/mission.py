@@ -18,6 +18,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import sys
 import time
 from contextlib import AsyncExitStack
@@ -282,9 +283,13 @@ async def mission(s: MissionSettings) -> MissionResult:
     starts = {r.robot_id: r for r in world.scenario.robots}
 
     ports = [free_tcp_port() for _ in range(len(ids) + 1)]
-    sink_cfg = SinkConfig(
-        out_dir=out, state_dir=out / "sink-state", mesh=_mesh_settings(ports[0], [])
-    )
+    state = out / "sink-state"
+    if state.exists():
+        # a new mission, not a restarted sink: resuming would merge the last run's map into
+        # this one (measured: a stale lavatube state added 140 m² of wrong free space)
+        log.info("mission: a new run in %s, removing the previous sink state", out)
+        shutil.rmtree(state)
+    sink_cfg = SinkConfig(out_dir=out, state_dir=state, mesh=_mesh_settings(ports[0], []))
     wall0 = time.monotonic()
     agents: list[Agent] = []
     hils: list[HilRobot] = []

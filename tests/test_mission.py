@@ -29,11 +29,13 @@ import numpy as np
 import pytest
 
 from teamd.config import AgentConfig, SinkConfig
+from teamd.grid import GridConfig, OccupancyGrid
 from teamd.mapio import read_map_server
 from teamd.mesh import Mesh, loopback_settings
 from teamd.mission import MissionSettings, mission
 from teamd.sink import Sink
 from teamd.tdma_clock import RealClock
+from teamd.tilestore import TileStore
 
 
 class Bounds(NamedTuple):
@@ -60,6 +62,12 @@ def _dig(d: Any, *path: str) -> Any:
 @pytest.mark.parametrize("world", sorted(BOUNDS))
 async def test_four_agents_and_a_sink_localise_and_map(world: str, tmp_path: Path) -> None:
     b = BOUNDS[world]
+    # the state a previous mission left in the same directory: a new mission starts afresh
+    # (resumed, this tile would count for robot 0 and add 4 m² far from the world)
+    stale = OccupancyGrid(GridConfig())
+    stale.integrate_scan((400.0, 400.0, 0.0), np.full(360, 2.0), np.deg2rad(np.arange(360.0)), 3.5)
+    tkey = next(iter(stale.tiles))
+    TileStore(tmp_path / "sink-state").append([(0, tkey, 9, stale.encode_tile(tkey))])
     settings = MissionSettings(
         world=world, robots=4, duration_s=b.duration_s, speedup=10.0, out_dir=tmp_path,
         progress=False, write_logs=False,
