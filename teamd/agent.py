@@ -242,6 +242,7 @@ class AgentCounters:
     schedule_reforms: int = 0
     team_rounds: int = 0  # rounds fused into the joint team filter
     team_handover_late: int = 0  # own windows begun without the predecessor's joint state
+    team_refreshed: int = 0  # robots of a stale joint state replaced by fresher reports
     team_states_sent: int = 0
     team_states_adopted: int = 0
     team_states_bad: int = 0
@@ -447,8 +448,15 @@ class Agent:
         self.counters.team_states_adopted += 1
         self._team_news.set()
         if self.id in f and not self.moving:
+            # a sender that missed this robot's last window holds it where it was before
+            self._team_refresh_self(f)
             self._take_team_pose(self.clock.now())
         return True
+
+    def _team_refresh_self(self, f: TeamFilter) -> None:
+        p = self.pose
+        if f.refresh(self.id, (p.x_m, p.y_m, p.theta_rad), p.covariance):
+            self.counters.team_refreshed += 1
 
     def _take_team_pose(self, stamp_s: float) -> None:
         assert self.team is not None
@@ -499,6 +507,18 @@ class Agent:
             self.team = f
             self.counters.team_rebuilds += 1
         assert f is not None  # this robot is always a member
+        # a state that missed a window holds that robot where it was before it drove: the
+        # robots' own latest reports say where they stand
+        self._team_refresh_self(f)
+        for rid in f.ids:
+            nb = self.neighbours.get(rid) if rid != self.id else None
+            if nb is None or nb.moving:
+                continue
+            nb = nb.in_frame(self.mirrored)
+            c = nb.cov_xy
+            cov = np.array([[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]])
+            if f.refresh(rid, (nb.xy[0], nb.xy[1], 0.0), cov, keep_heading=True):
+                self.counters.team_refreshed += 1
         b, var_b, _, _ = self.localizer.systematic()
         f.set_bias(self.id, b, var_b)
         odom = await self._odometry_now()

@@ -101,7 +101,17 @@ class TeamFilter:
             self.P[i + 3, i + 3] = self.noise.gyro_bias_sigma_radps**2
             self.P[i + 4, i + 4] = self.noise.scale_sigma**2
         self.counters = dict.fromkeys(
-            ("predictions", "zupts", "rounds", "used", "gated", "dropped", "poses"), 0
+            (
+                "predictions",
+                "zupts",
+                "rounds",
+                "used",
+                "gated",
+                "dropped",
+                "poses",
+                "refreshed",
+            ),
+            0,
         )
 
     # -- state ---------------------------------------------------------------------------------
@@ -448,6 +458,47 @@ class TeamFilter:
         g.P[np.ix_(old, old)] = self.P
         g.counters = self.counters
         return g
+
+    def refresh(
+        self,
+        rid: int,
+        pose: tuple[float, float, float],
+        cov: npt.ArrayLike,
+        keep_heading: bool = False,
+        slack_m: float = 0.05,
+    ) -> bool:
+        """Replace robot ``rid``'s block with a fresher estimate of it (``pose``, (3, 3)
+        ``cov``) when this state's disagrees beyond chance: χ²(2) 99.9 % on the position with
+        both covariances, and more than ``slack_m``. A state that missed a robot's window (a
+        hand-over that came late) still holds where it was before it drove: ranged against
+        that, the next mover would be pulled a window's drive off, and gating would then keep
+        it there. ``keep_heading``: the report's heading is not known (another robot's pose
+        report), so this state's stays. True when replaced."""
+        i = self._base(rid)
+        p = np.asarray(pose, dtype=np.float64).reshape(-1)
+        c = np.asarray(cov, dtype=np.float64)
+        if (
+            p.shape != (3,)
+            or c.shape != (3, 3)
+            or not (np.isfinite(p).all() and np.isfinite(c).all())
+        ):
+            raise GeometryError(f"robot {rid}: a refresh needs a finite pose and (3, 3) covariance")
+        e = self.x[i : i + 2] - p[:2]
+        S = self.P[i : i + 2, i : i + 2] + c[:2, :2]
+        try:
+            d2 = float(e @ np.linalg.solve(S, e))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        if d2 <= _CHI2_999[2] or float(np.hypot(*e)) <= slack_m:
+            return False
+        if keep_heading:
+            p[2] = self.x[i + 2]
+            c = c.copy()
+            c[2, :] = c[:, 2] = 0.0
+            c[2, 2] = self.P[i + 2, i + 2]
+        self.set_pose(rid, (float(p[0]), float(p[1]), float(p[2])), c)
+        self.counters["refreshed"] += 1
+        return True
 
     def set_pose(self, rid: int, pose: tuple[float, float, float], cov: npt.ArrayLike) -> None:
         """Replace one robot's pose (a re-initialised robot): uncorrelated with the rest."""

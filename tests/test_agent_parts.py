@@ -284,3 +284,19 @@ async def test_a_mover_waits_for_its_predecessors_state_and_grows_it_keeping_cor
     await asyncio.wait_for(begin, 5.0)
     assert agent.counters.team_handover_late == 1
     assert agent.team is f
+
+
+def test_a_state_that_missed_this_robots_window_does_not_move_it_back() -> None:
+    agent = _team_agent()
+    assert agent.adopt_team_state(_state_msg(10.0))  # robot 1 at (1, 0.5)
+    # its own window took it to (2.1, 0.5); a sender that missed that window still says (1, 0.5)
+    agent.localizer.reset((2.1, 0.5, 0.1), np.diag([1e-4, 1e-4, 1e-5]), 20.0, "fix")
+    assert agent.adopt_team_state(_state_msg(21.0))
+    assert agent.pose.x_m == pytest.approx(2.1)
+    assert agent.team is not None
+    assert agent.team.pose(1).x_m == pytest.approx(2.1)
+    assert agent.counters.team_refreshed == 1
+    # a state that agrees with it (within the covariance) is taken as it is
+    agent.localizer.reset((1.0, 0.5, 0.1), np.diag([1e-4, 4e-4, 1e-5]), 22.0, "fix")
+    assert agent.adopt_team_state(_state_msg(23.0))
+    assert agent.counters.team_refreshed == 1

@@ -240,3 +240,25 @@ def test_a_corridor_scan_constraint_moves_only_what_it_constrains() -> None:
     assert f.update_pose_info(0, z, np.zeros((3, 3))) == 0  # nothing informative
     with pytest.raises(GeometryError, match="3, 3"):
         f.update_pose_info(0, z, np.eye(2))
+
+
+def test_refresh_replaces_a_stale_robot_and_keeps_an_agreeing_one() -> None:
+    f = _square()
+    f.update_ranges(0, [1, 2, 3], [4.0, 4.0, 5.657], [0.03] * 3)
+    before = f.cross_cov(1, 0)
+    # robot 1's own report agrees within its covariance: the correlated state stays
+    assert not f.refresh(1, (4.01, 0.0, 0.3), np.diag([1e-4, 1e-4, 1e-4]), keep_heading=True)
+    np.testing.assert_array_equal(f.cross_cov(1, 0), before)
+    # robot 1 drove 1.2 m in a window this state missed: replaced, uncorrelated, heading kept
+    th = f.pose(1).theta_rad
+    assert f.refresh(1, (5.2, 0.1, 0.3), np.diag([4e-4, 4e-4, 1e-4]), keep_heading=True)
+    p = f.pose(1)
+    assert (p.x_m, p.y_m, p.theta_rad) == (5.2, 0.1, th)
+    assert p.covariance[0, 0] == 4e-4
+    assert np.max(np.abs(f.cross_cov(1, 0))) == 0.0
+    assert f.counters["refreshed"] == 1
+    # its own heading too when the report knows it (a robot refreshing itself)
+    assert f.refresh(2, (0.0, 5.0, 1.0), np.diag([1e-4, 1e-4, 1e-4]))
+    assert f.pose(2).theta_rad == 1.0
+    with pytest.raises(GeometryError, match="finite"):
+        f.refresh(2, (math.nan, 0.0, 0.0), np.eye(3))
