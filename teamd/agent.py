@@ -220,6 +220,9 @@ class _Obs:
     stamp_s: float
 
 
+_HANDOVER_REAL_S = 0.1  # the least real time a mover waits for its predecessor's joint state
+
+
 @dataclass
 class AgentCounters:
     fixes: int = 0
@@ -470,7 +473,13 @@ class Agent:
         in this robot's own gyro bias, which it measured while standing."""
         since = slot.start_s - self.config.window_s  # the predecessor's window began then
         if len(self.alive) > 1 and self._team_t < since:
-            deadline = self.clock.now() + self.config.team_handover_wait_s
+            # at least _HANDOVER_REAL_S of real time: a simulation 20x faster than real time
+            # leaves the radio 25 ms for 0.5 s, and a busy machine's event loop misses that
+            wait_s = max(
+                self.config.team_handover_wait_s, _HANDOVER_REAL_S / self.clock.real_s(1.0)
+            )
+            wait_s = min(wait_s, 0.5 * (self.config.window_s - self.config.buffer_s))
+            deadline = self.clock.now() + wait_s
             while self._team_t < since and self.clock.now() < deadline:
                 self._team_news.clear()
                 try:
@@ -511,8 +520,10 @@ class Agent:
         # robots' own latest reports say where they stand
         self._team_refresh_self(f)
         for rid in f.ids:
+            # every other robot stands now; a report sent while it still drove (the last one
+            # before its window ended) is still far closer than a state that missed the window
             nb = self.neighbours.get(rid) if rid != self.id else None
-            if nb is None or nb.moving:
+            if nb is None:
                 continue
             nb = nb.in_frame(self.mirrored)
             c = nb.cov_xy
@@ -986,7 +997,9 @@ class Agent:
         if q0 is not None and q1 is not None:
             me = odom_displacement(q0, q1, self.pose.theta_rad)
         moved = (0.0, 0.0)
-        if a0 is not None and a1 is not None:
+        # in TDMA the anchors stand: a change in their reports is their estimate moving (an
+        # adopted joint state, a fix), not them, and must not shift the range
+        if a0 is not None and a1 is not None and self.config.mode == "concurrent":
             moved = (a1[0] - a0[0], a1[1] - a0[1])
         return anchor_at_instant((0.0, 0.0), me, moved)
 
@@ -1002,11 +1015,13 @@ class Agent:
             [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],
             dtype=np.float64,
         )
-        if self._team_me is not None:
+        if self._team_me is not None and (self.config.team_moving_rounds or not self.moving):
             # this robot's window: the round goes into the joint filter, which weighs each
             # anchor by what the team knows of it; the live pose follows the joint estimate
             offsets = np.array([self._instant_offset(o, stamp) for o in obs], dtype=np.float64)
             peers = [o.nb.robot_id for o in obs]
+            if self.moving:
+                sigmas_m = sigmas_m * self.config.team_moving_sigma_factor
             est = self._team_me.update_peers(peers, ranges_m, sigmas_m, stamp, offsets)
             self.counters.team_rounds += 1
             self._take_team_pose(stamp)

@@ -81,6 +81,15 @@ class AgentConfig(_Strict):
     # or not; > 0 stops the drive this long before the window's buffer so the window also ends
     # with rounds taken standing (3 anchors x 10 samples at the Pozyx's 20 Hz = 1.5 s a round)
     team_stop_round_s: Annotated[float, Field(ge=0)] = 0.0
+    # estimator "team": fuse the rounds taken while driving too (False: only those taken
+    # standing, which needs team_stop_round_s > 0)
+    team_moving_rounds: bool = True
+    # estimator "team": a moving round's range sigmas are scaled by this. Its ranges are right
+    # against the truth (lavatube, seed 1: residual mean 1 mm, sigma 3.2 cm for a modelled
+    # 3.6 cm), but fused at face value they pulled the team off across the tube (RMSE 1.21 m,
+    # max 2.84 m against 0.21 m / 0.48 m at 3x; standing rounds only: 0.07 m / 0.28 m): their
+    # errors are not independent of the heading and timing they are corrected with
+    team_moving_sigma_factor: Annotated[float, Field(ge=1.0, le=100.0)] = 3.0
     # estimator "team": how long a mover waits, at the start of its window, for the joint state
     # its predecessor published at the end of its own; after that it goes on with what it holds
     # (counted as team_handover_late)

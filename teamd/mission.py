@@ -60,6 +60,11 @@ class MissionSettings(BaseModel):
     lidar_rate_hz: float = Field(5.0, gt=0)
     # estimator "team": scans matched to the own map at most this often (AgentConfig); 0 = off
     lidar_aid_hz: float = Field(0.0, ge=0)
+    # estimator "team": AgentConfig.team_stop_round_s, team_moving_rounds,
+    # team_moving_sigma_factor (None: the AgentConfig default)
+    team_stop_round_s: float | None = None
+    team_moving_rounds: bool | None = None
+    team_moving_sigma_factor: float | None = None
     seed: int = 0
     out_dir: Path = Path("teamd-out")
     hil_robots: int = Field(0, ge=0)
@@ -244,6 +249,9 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+_MAX_BACKLOG_STEPS = 5  # physics steps the simulation may catch up after a stall
+
+
 class _Done(Exception):
     pass
 
@@ -256,8 +264,17 @@ async def step_simulation(sim: Simulation, pace: Clock) -> None:
     change. On a loaded machine the mission then runs slower than ``pace``, never out of step.
     """
     dt = sim.params.physics_dt_s
+    backlog_s = _MAX_BACKLOG_STEPS * dt
+    behind_s = 0.0  # simulated time given up: the pace is not caught up after a stall
     while True:
-        await pace.sleep_until(sim.t_s + dt)
+        target = sim.t_s + dt
+        late = pace.now() - behind_s - target
+        if late > backlog_s:
+            # a stalled loop must not race through seconds of simulated time: messages in
+            # flight on the real radio (a joint state handed to the next mover) would arrive
+            # seconds late in simulated time (measured: 28 late hand-overs in a lavatube run)
+            behind_s += late - backlog_s
+        await pace.sleep_until(target + behind_s)
         sim.step()
         for _ in range(_SETTLE_PASSES):
             await asyncio.sleep(0)
@@ -313,6 +330,11 @@ async def mission(s: MissionSettings) -> MissionResult:
                 window_s=s.window_s,
                 estimator=s.estimator,
                 lidar_aid_hz=s.lidar_aid_hz,
+                **{
+                    k: v
+                    for k in ("team_stop_round_s", "team_moving_rounds", "team_moving_sigma_factor")
+                    if (v := getattr(s, k)) is not None
+                },
                 odom_heading=params.odom_heading,
                 initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
                 initial_heading_known=s.init == "known",
