@@ -395,3 +395,78 @@ def test_crlb_series_equals_the_bound_instant_by_instant(
         assert bound[0] == pytest.approx(want, rel=1e-6)
     elif not math.isfinite(want):
         assert not valid[0]
+
+
+# --- the bound with the anchors' own errors -------------------------------------------------
+
+
+def test_second_moment_per_bin_by_hand() -> None:
+    t = np.array([0.0, 10.0, 59.0, 60.0, 61.0])
+    e = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0], [0.0, 2.0], [0.0, 2.0]])
+    m = em.windowed_second_moment(t, e, 60.0)
+    # Bin [0, 60): E[x²] = 2/3, E[xy] = 0, E[y²] = 0 (a bias counts, not just the spread).
+    for k in (0, 1, 2):
+        np.testing.assert_allclose(m[k], [[2 / 3, 0.0], [0.0, 0.0]])
+    # Bin [60, 120): a constant 2 m offset in y is a second moment of 4 m².
+    np.testing.assert_allclose(m[3], [[0.0, 0.0], [0.0, 4.0]])
+    with pytest.raises(GeometryError, match="errors"):
+        em.windowed_second_moment(t, e[:3], 60.0)
+    with pytest.raises(GeometryError, match="bin_s"):
+        em.windowed_second_moment(t, e, 0.0)
+
+
+def test_anchor_error_counts_only_along_the_line_of_sight() -> None:
+    pos = np.zeros((1, 2))
+    anchors = np.array([[[5.0, 0.0], [0.0, 5.0]]])
+    # Anchor 0 errs 0.3 m rms in x (along its line of sight) and 2 m in y (across it).
+    moments = np.zeros((1, 2, 2, 2))
+    moments[0, 0] = np.diag([0.09, 4.0])
+    sig = em.anchor_range_sigma(pos, anchors, moments, 0.1)
+    assert sig[0, 0] == pytest.approx(math.sqrt(0.01 + 0.09))
+    assert sig[0, 1] == pytest.approx(0.1)  # a perfect anchor keeps the radio σ
+    with pytest.raises(GeometryError, match="disagree"):
+        em.anchor_range_sigma(pos, anchors, moments[:, :1], 0.1)
+
+
+@given(
+    pts=st.lists(
+        st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=5, max_size=5, unique=True
+    ),
+    err=st.lists(st.floats(-2, 2), min_size=8, max_size=8),
+)
+def test_anchor_errors_never_lower_the_bound(
+    pts: list[tuple[float, float]], err: list[float]
+) -> None:
+    p = np.array(pts[:1])
+    anchors = np.array([pts[1:]])
+    e = np.array(err).reshape(4, 2)
+    moments = (e[:, :, None] * e[:, None, :])[None]
+    sig = em.anchor_range_sigma(p, anchors, moments, 0.1)
+    assert np.all(sig >= 0.1 - 1e-12)
+    exact, ok = em.crlb_series(p, anchors, np.ones((1, 4), bool), 0.1)
+    folded, ok_a = em.crlb_series(p, anchors, np.ones((1, 4), bool), sig)
+    assert ok.tolist() == ok_a.tolist()
+    if ok[0] and exact[0] < 1e4:
+        assert folded[0] >= exact[0] * (1 - 1e-9)
+
+
+# --- the curves' class figures --------------------------------------------------------------
+
+
+def test_class_error_matches_compare_maps_on_a_partly_seen_room() -> None:
+    truth = _room_truth()
+    grid = OccupancyGrid(GridConfig(resolution_m=RES))
+    rng = np.random.default_rng(3)
+    angles = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    for _ in range(5):
+        pose = (rng.uniform(0.5, 2.5), rng.uniform(0.5, 1.5), rng.uniform(-3, 3))
+        grid.integrate_scan(pose, rng.uniform(0.3, 1.5, 90), angles, 3.5)
+    want = compare_maps(grid, truth)
+    got = em.class_error(truth.classes(), em.classes_on_truth(truth, grid))
+    assert got["absolute_pixel_error"] == want.absolute_pixel_error
+    assert got["normalised"] == pytest.approx(want.normalised)
+    assert got["coverage"] == pytest.approx(want.coverage)
+    assert got["known_error"] == pytest.approx(want.known_error)
+    assert 0 < got["coverage"] < 1  # a partly seen room, not a trivial case
+    with pytest.raises(GeometryError, match="class images"):
+        em.class_error(truth.classes(), truth.classes()[:-1])

@@ -57,12 +57,29 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
         mf = top["map_final"]
         assert mf["absolute_pixel_error"] < mf["world_absolute_pixel_error"]
         assert mf["coverage"] > mf["world_coverage"]
+    # Dead reckoning on the reference run's logs, at both rates, with the same poses.
+    odo = {r["lidar_hz"]: r for r in rows if r["label"] == "odometry"}
+    assert sorted(odo) == [0.1, 5.0]
+    assert odo[0.1]["loc"] == odo[5.0]["loc"]
+    assert odo[5.0]["derived_from"] == harness.run_key("corridor", "ekf", "tdma", 5.0)
+    assert "| odometry |" in md
+    assert "RMSE / odometry's" in md
     slam_rows = [r for r in rows if r["label"].startswith("RBPF-")]
     if mrpt_missing() is None:
         # Both particle counts at 5 Hz, the larger one also at 0.1 Hz.
         got = sorted((r["label"], r["lidar_hz"]) for r in slam_rows)
         assert got == [("RBPF-1", 5.0), ("RBPF-5", 0.1), ("RBPF-5", 5.0)]
         assert results["skipped"] == []
+        # The diagnosis: MRPT's other proposals on the same logs, not matrix rows.
+        diag = results["slam_diagnosis"]
+        assert sorted((d["pf_algorithm"], d["matched"]) for d in diag) == sorted(
+            harness.DIAGNOSIS_CONFIGS
+        )
+        for d in diag:
+            assert (d["particles"], d["lidar_hz"]) == (5, 5.0)
+            assert d["odometry_loc"]["max_m"] == pytest.approx(odo[5.0]["loc"]["max_m"])
+            assert d["loc"]["n"] == odo[5.0]["loc"]["n"]  # one pose per scan, every robot
+        assert "## The RBPF baseline's configuration" in md
     else:
         assert slam_rows == []
         assert "**Skipped:**" in md
@@ -92,7 +109,17 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
     # Targets: one per (target, world, mode) plus the wall time, each with a verdict.
     names = {t["target"] for t in results["targets"]}
     assert any(n.startswith("max loc error") for n in names)
-    assert any("CRLB" in n for n in names)
+    assert any("CRLB (≥3 LOS anchors)" in n for n in names)
+    assert any("CRLB with anchor errors" in n for n in names)
+    # The targets compare teamd's best estimator (ekf or team, the lower RMSE).
+    best = harness.best_teamd(rows, "corridor", "tdma", 5.0)
+    assert all(best in n for n in names if n.startswith(("max loc", "map error TEAM")))
+    rmse = {r["label"]: r["loc"]["rmse_m"] for r in rows if r["lidar_hz"] == 5.0}
+    assert rmse[best] == min(rmse["TEAM-ekf"], rmse["TEAM-team"])
+    for r in rows:
+        if r["label"].startswith("TEAM-") and r["lidar_hz"] == 5.0:
+            c = r["crlb"]
+            assert c["bound_with_anchor_errors_rms_m"] >= c["bound_rms_m"] * (1 - 1e-9)
     for t in results["targets"]:
         assert t["met"] is None or t["met"] == (t["ratio"] <= t["limit"])
     assert results["command"] in md
@@ -111,7 +138,8 @@ def test_slam_rows_skip_with_a_reason_when_mrpt_is_absent(
     results = json.loads((s.out_dir / "results.json").read_text())
     assert results["skipped"] == ["MRPT baseline unavailable: test"]
     assert "> **Skipped:** MRPT baseline unavailable: test" in md
-    assert [r["label"] for r in results["methods"]] == ["TEAM-ekf"]
+    assert [r["label"] for r in results["methods"]] == ["TEAM-ekf", "odometry"]
+    assert results["slam_diagnosis"] == []
     # Without a baseline the comparisons are open, not passed.
     loc = next(t for t in results["targets"] if t["target"].startswith("max loc error"))
     assert loc["met"] is None
@@ -155,6 +183,40 @@ def test_targets_from_hand_made_rows() -> None:
     assert got["map error TEAM-ekf 0.1 Hz / 5 Hz"] == (pytest.approx(2.0), False)
     assert got["loc RMSE TEAM-ekf / CRLB (≥3 LOS anchors)"] == (pytest.approx(1.2), True)
     assert got["wall time / limit"] == (pytest.approx(0.5), True)
+
+
+def test_targets_take_teamds_best_estimator_per_world_and_mode() -> None:
+    def row(label: str, rmse: float, max_m: float) -> dict[str, Any]:
+        return {
+            "label": label,
+            "world": "corridor",
+            "mode": "tdma",
+            "lidar_hz": 5.0,
+            "loc": {"max_m": max_m, "rmse_m": rmse},
+            "map_final": {"absolute_pixel_error": 100.0},
+            "crlb": {"ratio": 2.0, "ratio_with_anchor_errors": 0.8},
+        }
+
+    rows = [row("TEAM-ekf", 1.0, 2.0), row("TEAM-team", 0.2, 3.0), row("RBPF-50", 0.5, 4.0)]
+    assert harness.best_teamd(rows, "corridor", "tdma", 5.0) == "TEAM-team"  # by RMSE
+    assert harness.best_teamd(rows[:1], "corridor", "tdma", 5.0) == "TEAM-ekf"
+    assert harness.best_teamd([], "corridor", "tdma", 5.0) == "TEAM-ekf"  # nothing ran
+    results = {
+        "settings": {
+            "lidar_rates_hz": [5.0],
+            "slam_particles": [50],
+            "worlds": ["corridor"],
+            "modes": ["tdma"],
+            "quick": False,
+        },
+        "methods": rows,
+        "cpu": {},
+        "wall_s": {"total": 100.0},
+    }
+    got = {t["target"]: (t["ratio"], t["met"]) for t in targets(results)}
+    assert got["max loc error TEAM-team / RBPF-50"] == (pytest.approx(0.75), False)
+    assert got["loc RMSE TEAM-team / CRLB (≥3 LOS anchors)"] == (pytest.approx(2.0), False)
+    assert got["loc RMSE TEAM-team / CRLB with anchor errors"] == (pytest.approx(0.8), True)
 
 
 def _synthetic_log(n_scans: int, rate_hz: float) -> SensorLog:

@@ -25,7 +25,6 @@ from teamd.grid import (
     OccupancyGrid,
     TruthGrid,
     classify_log_odds,
-    compare_maps,
     merge,
     probability_to_log_odds,
 )
@@ -35,7 +34,9 @@ __all__ = [
     "ErrorStats",
     "MapSample",
     "ScanReplay",
+    "anchor_range_sigma",
     "binned",
+    "class_error",
     "classes_on_truth",
     "compose_se2",
     "crlb_rmse_m",
@@ -50,6 +51,7 @@ __all__ = [
     "rmse",
     "throttle_indices",
     "visible_truth",
+    "windowed_second_moment",
     "wrap_angle",
 ]
 
@@ -264,6 +266,62 @@ def crlb_series(
     bound = np.full(P.shape[0], math.inf)
     bound[ok] = np.sqrt(tr[ok] / det[ok])
     return bound, np.isfinite(bound)
+
+
+def windowed_second_moment(
+    t_s: npt.ArrayLike, errors_xy: npt.ArrayLike, bin_s: float
+) -> FloatArray:
+    """Per sample (n, 2, 2): E[e eᵀ] of the position errors ``errors_xy`` (n, 2) over the
+    samples in the same ``bin_s`` time bin (bins start at 0). The second moment, not the
+    covariance about the bin mean: a bias is part of what an anchor gets wrong."""
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    e = np.asarray(errors_xy, dtype=np.float64)
+    if e.shape != (t.shape[0], 2):
+        raise GeometryError(f"errors must be (n, 2) for {t.shape[0]} times, got {e.shape}")
+    if not (math.isfinite(bin_s) and bin_s > 0):
+        raise GeometryError(f"bin_s must be > 0, got {bin_s}")
+    out = np.zeros((t.shape[0], 2, 2))
+    if t.size == 0:
+        return out
+    idx = np.floor(t / bin_s).astype(np.int64)
+    _, inv = np.unique(idx, return_inverse=True)
+    inv = inv.reshape(-1)
+    outer = e[:, :, None] * e[:, None, :]
+    n = np.bincount(inv).astype(np.float64)
+    for i in range(2):
+        for j in range(2):
+            out[:, i, j] = (np.bincount(inv, weights=outer[:, i, j]) / n)[inv]
+    return out
+
+
+def anchor_range_sigma(
+    position_xy: npt.ArrayLike,
+    anchors_xy: npt.ArrayLike,
+    anchor_moment: npt.ArrayLike,
+    sigma_m: float,
+) -> FloatArray:
+    """Range σ (n, k) m with each anchor's position error folded in: √(σ² + uᵀ Σ u).
+
+    ``position_xy`` (n, 2) the target, ``anchors_xy`` (n, k, 2) the anchors' true positions,
+    ``anchor_moment`` (n, k, 2, 2) each anchor's error second moment, u the unit vector from
+    anchor to target. An anchor displaced by δ moves the range by −uᵀδ to first order, so
+    independent anchor errors add uᵀΣu to the range variance: the bound of a fix that does
+    not know where its anchors really are (a hybrid Cramér–Rao bound, anchors random)."""
+    P = np.asarray(position_xy, dtype=np.float64)
+    A = np.asarray(anchors_xy, dtype=np.float64)
+    S = np.asarray(anchor_moment, dtype=np.float64)
+    if A.ndim != 3 or A.shape[0] != P.shape[0] or S.shape != (*A.shape[:2], 2, 2):
+        raise GeometryError(
+            f"positions (n, 2), anchors (n, k, 2), moments (n, k, 2, 2) disagree: "
+            f"{P.shape}, {A.shape}, {S.shape}"
+        )
+    if not (math.isfinite(sigma_m) and sigma_m > 0):
+        raise GeometryError(f"sigma_m must be > 0, got {sigma_m}")
+    d = P[:, None, :] - A
+    dist = np.hypot(d[..., 0], d[..., 1])
+    u = d / np.where(dist > 0, dist, 1.0)[..., None]
+    proj = np.einsum("nki,nkij,nkj->nk", u, S, u)
+    return np.asarray(np.sqrt(sigma_m**2 + np.maximum(proj, 0.0)))
 
 
 # --- maps ------------------------------------------------------------------------------------
@@ -499,6 +557,7 @@ class ScanReplay:
         self.skipped = 0
         self.rejected = 0
         self.integrate_s: list[float] = []
+        self._truth_classes: npt.NDArray[np.int8] | None = None
 
     @classmethod
     def agent_rule(
@@ -554,8 +613,17 @@ class ScanReplay:
 
     def sample(self, t_s: float) -> MapSample:
         grid = self.merged()
-        err = compare_maps(grid, self.truth)
-        return map_sample(t_s, grid, err)
+        if self._truth_classes is None:
+            self._truth_classes = self.truth.classes()
+        err = class_error(self._truth_classes, classes_on_truth(self.truth, grid))
+        return MapSample(
+            t_s=t_s,
+            absolute_pixel_error=int(err["absolute_pixel_error"]),
+            normalised=float(err["normalised"]),
+            explored_area_m2=grid.explored_area_m2(),
+            coverage=float(err["coverage"]),
+            known_error=float(err["known_error"]),
+        )
 
     def run(
         self,
@@ -587,6 +655,30 @@ class ScanReplay:
                 k += 1
             out.append(self.sample(float(cp)))
         return out
+
+
+def class_error(truth_classes: npt.ArrayLike, map_classes: npt.ArrayLike) -> dict[str, float | int]:
+    """The class figures of :func:`teamd.grid.compare_maps` from the two class images (H, W)
+    (-1 unknown, 0 free, 100 occupied): ``absolute_pixel_error``, ``normalised``,
+    ``coverage`` and ``known_error``, without its occupied-cell matching (two distance
+    transforms of the whole truth, which the map-error curves do not report)."""
+    tc = np.asarray(truth_classes).ravel()
+    mc = np.asarray(map_classes).ravel()
+    if tc.shape != mc.shape or tc.size == 0:
+        raise GeometryError(f"class images differ or are empty: {tc.shape}, {mc.shape}")
+    wrong = int(np.count_nonzero(tc != mc))
+    map_known = mc != UNKNOWN
+    truth_known = tc != UNKNOWN
+    n_map_known = int(np.count_nonzero(map_known))
+    n_truth_known = int(np.count_nonzero(truth_known))
+    known_wrong = int(np.count_nonzero(map_known & (tc != mc)))
+    covered = int(np.count_nonzero(map_known & truth_known))
+    return {
+        "absolute_pixel_error": wrong,
+        "normalised": wrong / tc.size,
+        "coverage": covered / n_truth_known if n_truth_known else 0.0,
+        "known_error": known_wrong / n_map_known if n_map_known else 0.0,
+    }
 
 
 def map_sample(t_s: float, grid: OccupancyGrid, err: MapError) -> MapSample:

@@ -109,6 +109,18 @@ class SlamSettings(BaseModel):
     lf_std_hit_m: float = Field(0.20, gt=0)
     lf_decimation: int = Field(5, ge=1)
     max_occupancy_certainty: float = Field(0.6, gt=0.5, lt=1)
+    # powFactor: the exponent on each particle's observation likelihood (MRPT's shipped
+    # value 0.01 flattens the weights of 72 decimated beams into near-uniform ones).
+    pow_factor: float = Field(0.01, gt=0, le=1)
+    pf_aux_max_samples: int = Field(400, ge=1)  # pfAuxFilterOptimal_MaximumSearchSamples
+    # The odometry motion model (CActionRobotMovement2D's Gaussian model, MRPT's field units):
+    # σ_xy = a1·d + a2·|Δθ| (a2 in m/rad), σ_θ = a3·d + a4·|Δθ| (a3 in rad/m), with floors.
+    # None: MRPT's defaults (1 %, 0.057 m/rad, 1°/m, 5 %, 0.01 m, 0.2°).
+    motion_model: tuple[float, float, float, float, float, float] | None = None
+    # ICP of PF_algorithm 2 (CICP::TConfigParams): the initial and final correspondence
+    # distances; MRPT's defaults 0.75 m / 0.1 m.
+    icp_threshold_m: float = Field(0.75, gt=0)
+    icp_smallest_threshold_m: float = Field(0.1, gt=0)
     seed: int = Field(0, ge=0)  # RANDOM_SEED: rbpf-slam otherwise seeds from the clock
     log_frequency: int = Field(0, ge=0)  # >0 also saves mapping_%05u.png every that many steps
     timeout_s: float = Field(3600.0, gt=0)
@@ -164,13 +176,14 @@ def build_converter(cache_dir: Path | str) -> Path:
     if binary.is_file() and os.access(binary, os.X_OK):
         return binary
     includes = [f"-I{d}" for d in sorted(_MRPT_INCLUDE.glob("*/include"))]
+    tmp = binary.with_name(f"{binary.name}.{os.getpid()}.tmp")  # two builders may race
     cmd = [
         "g++",
         "-O1",
         "-std=c++17",
         str(CONVERTER_SOURCE),
         "-o",
-        str(binary) + ".tmp",
+        str(tmp),
         *includes,
         f"-I{_MRPT_INCLUDE}",
         *(f"-l{lib}" for lib in _MRPT_LIBS),
@@ -178,7 +191,7 @@ def build_converter(cache_dir: Path | str) -> Path:
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise MrptError(f"building mrpt_sf failed (rc {proc.returncode}): {proc.stderr[-2000:]}")
-    os.replace(str(binary) + ".tmp", binary)
+    os.replace(tmp, binary)
     log.info("built %s", binary)
     return binary
 
@@ -216,9 +229,11 @@ landmarksMap_count=0
 beaconMap_count=0
 pointsMap_count=0
 likelihoodMapSelection=-1
-powFactor=0.01
-pfAuxFilterOptimal_MaximumSearchSamples=400
+powFactor={s.pow_factor}
+pfAuxFilterOptimal_MaximumSearchSamples={s.pf_aux_max_samples}
 pfOptimalProposal_mapSelection=0
+thresholdDist={s.icp_threshold_m}
+smallestThresholdDist={s.icp_smallest_threshold_m}
 
 [MappingApplication_occupancyGrid_00_creationOpts]
 resolution={s.resolution_m}
@@ -285,7 +300,10 @@ def run_rbpf_slam(
         f"carmen2rawlog on {carmen_log}",
         settings.timeout_s,
     )
-    said = _run([str(converter), str(obs_rawlog), str(sf_rawlog)], "mrpt_sf", settings.timeout_s)
+    motion = [f"{v:.9g}" for v in settings.motion_model] if settings.motion_model else []
+    said = _run(
+        [str(converter), str(obs_rawlog), str(sf_rawlog), *motion], "mrpt_sf", settings.timeout_s
+    )
     log.debug("robot %d: %s", robot_id, said.strip())
     ini = write_config(work_dir / "rbpf-slam.ini", sf_rawlog, out_dir, settings)
     # rbpf-slam wipes logOutput_dir itself; run in work_dir so stray files land there.
