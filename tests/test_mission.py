@@ -163,3 +163,38 @@ async def test_the_lidar_aid_fuses_wall_constraints_and_is_off_by_default(tmp_pa
         assert c["lidar_aid_fused"] >= 0.8 * c["lidar_aid_matches"], (rid, c)
         assert m["localization"][rid]["max_m"] < 0.5, (rid, m["localization"][rid])
     assert AgentConfig(robot_id=0).lidar_aid_hz == 0.0
+
+
+async def test_the_physics_gives_up_a_stall_instead_of_racing_through_it() -> None:
+    """After a stall the simulation catches up at most 5 physics steps and then keeps the
+    pace: racing through seconds of simulated time would make every message in flight on the
+    real radio (a joint state handed to the next mover) arrive seconds late."""
+    import asyncio
+
+    from teamd.mission import step_simulation
+    from teamd.sim.simulation import Simulation
+    from teamd.sim.world import load_world
+    from teamd.tdma_clock import ManualClock
+
+    sim = Simulation(load_world("corridor"), n_robots=1)
+    dt = sim.params.physics_dt_s
+    pace = ManualClock()
+    task = asyncio.create_task(step_simulation(sim, pace))
+    try:
+        await asyncio.wait_for(pace.wait_sleepers(1), 5.0)
+        await pace.advance(10 * dt)  # on pace: ten steps
+        await asyncio.wait_for(pace.wait_sleepers(1), 5.0)
+        assert sim.t_s == pytest.approx(10 * dt)
+        pace._t += 100.0  # a stall: the pace jumps 100 s while the loop does not run
+        await asyncio.wait_for(pace.wait_sleepers(1), 5.0)
+        for _ in range(50):  # let the loop run: no step may happen without the pace moving
+            await asyncio.sleep(0)
+        assert sim.t_s <= 10 * dt + 6 * dt + 1e-9  # the backlog it caught up, not 100 s
+        t1 = sim.t_s
+        await pace.advance(10 * dt)  # then on pace again
+        await asyncio.wait_for(pace.wait_sleepers(1), 5.0)
+        assert sim.t_s == pytest.approx(t1 + 10 * dt, abs=1.01 * dt)
+    finally:
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
