@@ -989,8 +989,6 @@ class Agent:
     def _instant_offset(self, o: _Obs, t_to: float) -> tuple[float, float]:
         """The virtual-anchor shift of ``o`` to ``t_to``: this robot's displacement since the
         range (its heading turns the odometry into the team frame) minus the anchor's."""
-        a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
-        a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
         me = (0.0, 0.0)
         q0 = self._odo_history.at(o.t_mid_s, 0.25)
         q1 = self._odo_history.at(t_to, 0.25)
@@ -999,21 +997,19 @@ class Agent:
         moved = (0.0, 0.0)
         # in TDMA the anchors stand: a change in their reports is their estimate moving (an
         # adopted joint state, a fix), not them, and must not shift the range
-        if a0 is not None and a1 is not None and self.config.mode == "concurrent":
-            moved = (a1[0] - a0[0], a1[1] - a0[1])
+        if self.config.mode == "concurrent":
+            a0 = self.neighbours.position_at(o.nb.robot_id, o.t_mid_s, self.mirrored)
+            a1 = self.neighbours.position_at(o.nb.robot_id, t_to, self.mirrored)
+            if a0 is not None and a1 is not None:
+                moved = (a1[0] - a0[0], a1[1] - a0[1])
         return anchor_at_instant((0.0, 0.0), me, moved)
 
     def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
         stamp = max(o.stamp_s for o in obs)
-        anchors_xy = np.array([self._at_instant(o, stamp) for o in obs], dtype=np.float64)
         ranges_m = np.array([o.mean_m for o in obs], dtype=np.float64)
         # The sample spread over sqrt(n) is the standard error of the mean range.
         sigmas_m = np.array(
             [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs], dtype=np.float64
-        )
-        anchor_cov = np.array(
-            [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],
-            dtype=np.float64,
         )
         if self._team_me is not None and (self.config.team_moving_rounds or not self.moving):
             # this robot's window: the round goes into the joint filter, which weighs each
@@ -1028,6 +1024,11 @@ class Agent:
             if est.n_anchors == 0:
                 est = replace(est, source="odometry")  # every range gated or dropped
         else:
+            anchors_xy = np.array([self._at_instant(o, stamp) for o in obs], dtype=np.float64)
+            anchor_cov = np.array(
+                [[[o.nb.cov_xy[0], o.nb.cov_xy[1]], [o.nb.cov_xy[2], o.nb.cov_xy[3]]] for o in obs],
+                dtype=np.float64,
+            )
             est = self.localizer.update_ranges(
                 anchors_xy, ranges_m, sigmas_m, stamp, anchor_cov=anchor_cov, moving=self.moving
             )
