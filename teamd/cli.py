@@ -6,9 +6,7 @@ behaves; SIGTERM cancels the main task so cleanup (motors stopped, sessions clos
 
 from __future__ import annotations
 
-import asyncio
 import logging
-import signal
 import sys
 from collections.abc import Coroutine
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Annotated, Any, Literal
 import typer
 
 from teamd.errors import TeamdError
+from teamd.signals import run_until_signalled
 
 app = typer.Typer(
     add_completion=False,
@@ -39,26 +38,7 @@ def _setup_logging(verbose: int) -> None:
 
 
 def _run(coro: Coroutine[Any, Any, int | None]) -> int:
-    """Run ``coro`` with SIGTERM/SIGINT cancelling it, so that cleanup code runs."""
-
-    async def main() -> int | None:
-        task = asyncio.current_task()
-        assert task is not None
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, task.cancel)
-        try:
-            return await coro
-        except asyncio.CancelledError:
-            log.info("stopped by signal")
-            return 0
-
-    try:
-        rc = asyncio.run(main())
-    except TeamdError as exc:
-        typer.echo(f"teamd: error: {exc}", err=True)
-        return 1
-    return int(rc or 0)
+    return run_until_signalled(coro, "teamd")
 
 
 Verbose = Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output.")]

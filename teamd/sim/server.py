@@ -28,13 +28,13 @@ import asyncio
 import json
 import logging
 import os
-import signal
 import sys
 import time
 from contextlib import AsyncExitStack
 from pathlib import Path
 
-from teamd.errors import ConfigError, TeamdError
+from teamd.errors import ConfigError
+from teamd.signals import run_until_signalled
 from teamd.sim.hil import HilRobot, LidarModel
 from teamd.sim.simulation import SimParams, Simulation
 from teamd.sim.world import World, load_world
@@ -173,32 +173,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     t0 = time.monotonic() if args.t0_mono is None else args.t0_mono
 
-    async def run() -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, task.cancel)
-        try:
-            await serve_world(
-                args.world,
-                args.robots,
-                args.seed,
-                args.speedup,
-                args.link_dir,
-                t0,
-                lidar_model=args.lidar_model,
-                status_period_s=args.status_period,
-            )
-        except asyncio.CancelledError:
-            log.info("stopped by signal")
-
-    try:
-        asyncio.run(run())
-    except TeamdError as exc:
-        print(f"teamd sim server: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return run_until_signalled(
+        serve_world(
+            args.world,
+            args.robots,
+            args.seed,
+            args.speedup,
+            args.link_dir,
+            t0,
+            lidar_model=args.lidar_model,
+            status_period_s=args.status_period,
+        ),
+        "teamd sim server",
+    )
 
 
 if __name__ == "__main__":
