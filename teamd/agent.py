@@ -221,6 +221,10 @@ class _Obs:
 
 
 _HANDOVER_REAL_S = 0.1  # the least real time a mover waits for its predecessor's joint state
+# below these the base counts as at rest: far under a Burger's slowest drive, far over its
+# encoder quantisation and the gyro's noise (0.01 °/s/√Hz)
+_REST_MPS = 1e-3
+_REST_RADPS = 0.02
 
 
 @dataclass
@@ -245,6 +249,7 @@ class AgentCounters:
     schedule_reforms: int = 0
     team_rounds: int = 0  # rounds fused into the joint team filter
     team_handover_late: int = 0  # own windows begun without the predecessor's joint state
+    team_settle_late: int = 0  # hand-overs sent before the base reported rest
     team_refreshed: int = 0  # robots of a stale joint state replaced by fresher reports
     team_states_sent: int = 0
     team_states_adopted: int = 0
@@ -535,6 +540,39 @@ class Agent:
         odom = await self._odometry_now()
         self._team_me = TeamMember(f, self.id)
         self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+
+    async def _team_settle(self, end_s: float) -> None:
+        """Bring the joint filter to where this robot came to rest before it is handed over.
+
+        The odometry task predicts at its own rate, so the last prediction is up to one period
+        old when the drive stops, and a real base decelerates after that. Handed over there,
+        every window left the mover a few centimetres behind itself in the team's eyes, always
+        along its drive: the next movers trilaterated against that and the whole team drifted
+        with it (lavatube, 25 min: every robot 0.7 m off at the end, all the same way).
+        """
+        me = self._team_me
+        assert me is not None
+        period = 1.0 / self.config.odom_rate_hz
+        # half of what is left of the buffer: the hand-over must still reach the next mover
+        deadline = self.clock.now() + 0.5 * max(0.0, end_s - self.clock.now())
+        while True:
+            try:
+                odom = await self.clock.wait_for(
+                    self.devices.base.read_odometry(timeout_s=None), period
+                )
+            except (DeviceError, TimeoutError) as exc:
+                self.counters.device_errors += 1
+                log.debug("robot %d settle: %s", self.id, exc)
+                odom = None
+            if odom is not None:
+                me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+                still = abs(odom.v_mps) < _REST_MPS and abs(odom.w_radps) < _REST_RADPS
+                if still:
+                    return
+            if self.clock.now() >= deadline:
+                self.counters.team_settle_late += 1
+                return
+            await self.clock.sleep(min(period, max(0.0, deadline - self.clock.now())))
 
     def _team_end(self, stamp_s: float) -> None:
         f = self.team
@@ -849,6 +887,10 @@ class Agent:
                     tg.create_task(self._range_until(range_end), name=f"r{self.id}-ranging")
             finally:
                 if self._team_me is not None:
+                    task = asyncio.current_task()
+                    if task is None or not task.cancelling():
+                        # (a cancelled daemon's simulated time may no longer advance)
+                        await self._team_settle(slot.end_s)
                     self._take_team_pose(self.clock.now())
                     self._team_end(self.clock.now())
                     self._team_me = None
@@ -934,7 +976,6 @@ class Agent:
                 reserve = self._range_s if self.uses_team else 0.0
                 if self.clock.now() + reserve >= end_s:
                     break
-                t_start = self.devices.radio.now_s()
                 t0 = self.clock.now()
                 reading = await self.devices.radio.range(
                     nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
@@ -946,10 +987,10 @@ class Agent:
                 self.counters.ranges_ok += 1
                 o = _Obs(nb, self._unbiased(nb.robot_id, reading.mean_m), reading.spread_m,
                          reading.n_samples,
-                         0.5 * (t_start + reading.stamp_s), reading.stamp_s)  # fmt: skip
+                         reading.mid_s, reading.stamp_s)  # fmt: skip
                 obs.append(o)
             if obs:
-                self._apply_ranges(obs)
+                self._apply_ranges(obs, await self._predict_now())
             elif self.uses_team and self.clock.now() + self._range_s >= end_s:
                 return
 
@@ -1004,8 +1045,33 @@ class Agent:
                 moved = (a1[0] - a0[0], a1[1] - a0[1])
         return anchor_at_instant((0.0, 0.0), me, moved)
 
-    def _apply_ranges(self, obs: Sequence[_Obs]) -> None:
-        stamp = max(o.stamp_s for o in obs)
+    async def _predict_now(self) -> float | None:
+        """Predict the estimators to the base's odometry now; its stamp, None if unread.
+
+        A round's ranges are brought to this instant and fused into a state predicted to the
+        same instant. The odometry task's last prediction is up to a period older than the
+        round, and a moving round fused there corrects the state for motion the next
+        prediction then adds again.
+        """
+        try:
+            odom = await self.clock.wait_for(
+                self.devices.base.read_odometry(timeout_s=None), 1.0 / self.config.odom_rate_hz
+            )
+        except (DeviceError, TimeoutError) as exc:
+            self.counters.device_errors += 1
+            log.debug("robot %d odometry for a round: %s", self.id, exc)
+            return None
+        q = (odom.x_m, odom.y_m, odom.theta_rad)
+        self._odo_history.append(odom.stamp_s, q)
+        est = self.localizer.predict(q, odom.stamp_s)
+        if self._team_me is not None:
+            self._team_me.predict(q, odom.stamp_s)
+        self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
+        return odom.stamp_s
+
+    def _apply_ranges(self, obs: Sequence[_Obs], stamp_s: float | None = None) -> None:
+        # the round's instant: the odometry just predicted to (the last range's end without)
+        stamp = max(o.stamp_s for o in obs) if stamp_s is None else stamp_s
         ranges_m = np.array([o.mean_m for o in obs], dtype=np.float64)
         # The sample spread over sqrt(n) is the standard error of the mean range.
         sigmas_m = np.array(

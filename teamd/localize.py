@@ -1645,9 +1645,10 @@ class OdometryLatch:
     """Successive raw odometry poses as increments, for a filter's ``predict``.
 
     :meth:`step` gives (dx_m, dy_m, dtheta_rad, dt_s) since the previous pose, in the previous
-    pose's frame; None for the first pose (it latches), a non-finite one (counted in
-    ``counters["odom_rejected"]``) or a jump beyond ``max_step_m`` (a wheel-odometry reset or
-    glitch: counted in ``counters["odom_jumps"]`` and relatched)."""
+    pose's frame; None for the first pose (it latches), one older than the last (skipped),
+    a non-finite one (counted in ``counters["odom_rejected"]``) or a jump beyond
+    ``max_step_m`` (a wheel-odometry reset or glitch: counted in ``counters["odom_jumps"]``
+    and relatched)."""
 
     def __init__(self, max_step_m: float) -> None:
         self.max_step_m = max_step_m
@@ -1662,6 +1663,8 @@ class OdometryLatch:
             counters["odom_rejected"] += 1
             return None
         prev, prev_t = self.pose, self._t
+        if prev_t is not None and stamp_s < prev_t:
+            return None  # read before the last one taken (two readers interleaved): stale
         self.pose, self._t = (o[0], o[1], o[2]), float(stamp_s)
         if prev is None or prev_t is None:
             return None

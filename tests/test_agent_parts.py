@@ -300,3 +300,62 @@ def test_a_state_that_missed_this_robots_window_does_not_move_it_back() -> None:
     agent.localizer.reset((1.0, 0.5, 0.1), np.diag([1e-4, 4e-4, 1e-5]), 22.0, "fix")
     assert agent.adopt_team_state(_state_msg(23.0))
     assert agent.counters.team_refreshed == 1
+
+
+async def test_the_hand_over_holds_the_mover_where_it_came_to_rest() -> None:
+    """The joint state is handed over with the odometry read once the base reports rest, not
+    the odometry task's last prediction before the stop (which left every mover behind
+    itself along its drive, and the team drifting with it)."""
+    import asyncio
+
+    from teamd.teamfilter import TeamMember
+
+    agent = _team_agent()
+    sim = agent.devices.base._sim
+    clock = agent.clock
+    assert agent.adopt_team_state(_state_msg(10.0))
+    assert agent.team is not None
+    me = TeamMember(agent.team, 1)
+    agent._team_me = me
+    o0 = sim.odometry(1)
+    me.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
+    x0 = agent.team.pose(1).x_m
+    sim.set_command(1, 0.2, 0.0)
+    for _ in range(50):  # 1 s of driving; the odometry task predicted none of it
+        sim.step()
+    sim.set_command(1, 0.0, 0.0)  # the drive stops: the base still reports its last twist
+    assert sim.odometry(1).v_mps > 0.1
+    settle = asyncio.create_task(agent._team_settle(clock.now() + 0.6))
+    await asyncio.wait_for(clock.wait_sleepers(1), 5.0)
+    assert not settle.done()  # it waits for the base to report rest
+    await _run_sim(settle, sim, clock)
+    o1 = sim.odometry(1)
+    assert abs(o1.v_mps) < 1e-3
+    moved = math.hypot(o1.x_m - o0.x_m, o1.y_m - o0.y_m)
+    assert moved == pytest.approx(0.2, abs=0.01)
+    # the team pose moved by the odometry's full displacement (heading 0.1 rad in the team)
+    assert agent.team.pose(1).x_m - x0 == pytest.approx(moved * math.cos(0.1), abs=2e-3)
+    assert agent.counters.team_settle_late == 0
+    # a base that never reports rest costs half the time left, counted
+    sim.set_command(1, 0.2, 0.0)
+    sim.step()
+    t0 = clock.now()
+    settle = asyncio.create_task(agent._team_settle(t0 + 0.2))
+    await _run_sim(settle, sim, clock)
+    assert agent.counters.team_settle_late == 1
+    assert clock.now() - t0 == pytest.approx(0.1, abs=0.026)
+
+
+async def _run_sim(task, sim, clock) -> None:  # type: ignore[no-untyped-def]
+    import asyncio
+
+    for _ in range(40):
+        if task.done():
+            break
+        try:
+            await asyncio.wait_for(clock.wait_sleepers(1), 0.5)
+        except TimeoutError:
+            continue
+        sim.step()
+        await clock.advance(0.025)
+    await asyncio.wait_for(task, 5.0)

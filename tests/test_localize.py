@@ -536,6 +536,17 @@ def test_odometry_jump_relatches() -> None:
     assert loc.counters["odom_rejected"] == 1
 
 
+def test_an_odometry_reading_older_than_the_last_is_skipped() -> None:
+    # two readers (the odometry task and a ranging round) may hand in their readings out of
+    # order: the older one must neither move the pose back nor count the way twice
+    loc = Localizer((0.0, 0.0, 0.0))
+    loc.predict((0.0, 0.0, 0.0), 0.0)
+    loc.predict((0.2, 0.0, 0.0), 0.2)
+    assert loc.predict((0.1, 0.0, 0.0), 0.1).x_m == pytest.approx(0.2)
+    assert loc.predict((0.3, 0.0, 0.0), 0.3).x_m == pytest.approx(0.3)
+    assert (loc.counters["odom_rejected"], loc.counters["odom_jumps"]) == (0, 0)
+
+
 # matches _drive's odometry: 3 % scale noise, 0.02 rad/m heading bias, 0.016 rad/√m noise
 ODOM_NOISE = OdomNoise(
     along_var_per_m=0.01**2,

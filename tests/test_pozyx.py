@@ -280,6 +280,9 @@ async def test_uwbrange_ten_samples_at_the_radio_rate(emu: PozyxEmulator) -> Non
         assert reading.n_samples == 10
         assert emu.rangings == 10
         assert elapsed >= 0.9 * 9 / 20.0  # 20 Hz: nine periods after the first
+        # the mean instant of the ten exchanges: after the first, before the burst's end, by
+        # about half the nine periods between the first and the last
+        assert reading.stamp_s - reading.mid_s == pytest.approx(4.5 / 20.0, rel=0.35)
         many = await radio.range_many([PEER_A, PEER_B, GONE], samples=3)
         means = {k: v and v.mean_m for k, v in many.items()}
         assert means == {PEER_A: pytest.approx(3.21), PEER_B: pytest.approx(4.5), GONE: None}
@@ -319,7 +322,7 @@ async def test_rate_cap_spaces_samples() -> None:
     ):
         loop = asyncio.get_running_loop()
         t0 = loop.time()
-        assert await radio._range_samples(PEER_A, 5) == [3.21] * 5
+        assert [r for r, _ in await radio._range_samples(PEER_A, 5)] == [3.21] * 5
         assert loop.time() - t0 >= 0.9 * 4 / 20.0
 
 
@@ -344,6 +347,7 @@ async def test_remote_ranging_and_settings(emu: PozyxEmulator) -> None:
         reading = await radio.remote_range(PEER_A, PEER_B, samples=3)
         assert reading is not None
         assert (reading.mean_m, reading.n_samples) == (pytest.approx(2.0), 3)
+        assert reading.mid_s < reading.stamp_s
         assert await radio.remote_settings(PEER_A) == DEFAULT_UWB
         assert await radio.remote_range(PEER_A, GONE, samples=3) is None
         assert await radio.remote_range(GONE, PEER_A, samples=2, timeout_s=5.0) is None

@@ -363,6 +363,9 @@ async def test_radio_range_takes_ten_samples_on_the_simulated_clock() -> None:
         assert reading is not None
         assert reading.n_samples == 10
         assert reading.stamp_s == pytest.approx(0.5, abs=0.021)  # 10 samples at 20 Hz
+        # the samples' mean instant, not the call's middle (0.25 s): each exchange completes
+        # at the end of its period, so a moving robot's mean range is its range at 0.275 s
+        assert reading.mid_s == pytest.approx(0.275, abs=0.021)
         assert abs(reading.mean_m - 3.0) < 0.15
         assert await radio.range(9, timeout_s=1.0) is None  # nobody with that id
         assert (await radio.settings()).channel == 5

@@ -59,6 +59,9 @@ class RangeReading:
     spread_m: float
     n_samples: int
     stamp_s: float
+    # the mean instant of the samples averaged: a moving robot's mean range is its range then
+    # (the end of the burst is 0.5 s later, the middle of the call a period early)
+    mid_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,8 +171,9 @@ class RangingRadio(Device):
         """This radio's network id."""
 
     @abc.abstractmethod
-    async def _range_samples(self, peer_id: int, samples: int) -> list[float]:
-        """Take up to ``samples`` raw two-way ranges to ``peer_id`` in metres.
+    async def _range_samples(self, peer_id: int, samples: int) -> list[tuple[float, float]]:
+        """Take up to ``samples`` raw two-way ranges to ``peer_id``: (metres, ``now_s()`` when
+        the exchange completed).
 
         Failed individual attempts are simply missing from the list; an unreachable peer gives [].
         """
@@ -204,12 +208,13 @@ class RangingRadio(Device):
         except DeviceError as exc:
             log.debug("range to %d failed: %s", peer_id, exc)
             return None
-        good = [r for r in raw_m if math.isfinite(r) and r >= 0.0]
+        good = [(r, t) for r, t in raw_m if math.isfinite(r) and r >= 0.0]
         self.counters.dropped += len(raw_m) - len(good)
         if not good:
             return None
-        mean_m, spread_m = average_ranges(np.asarray(good, dtype=np.float64))
-        return RangeReading(peer_id, float(mean_m), float(spread_m), len(good), self.now_s())
+        mean_m, spread_m = average_ranges(np.asarray([r for r, _ in good], dtype=np.float64))
+        mid_s = math.fsum(t for _, t in good) / len(good)
+        return RangeReading(peer_id, float(mean_m), float(spread_m), len(good), self.now_s(), mid_s)
 
     async def range_many(
         self, peer_ids: list[int], samples: int = 10, timeout_s: float | None = 5.0

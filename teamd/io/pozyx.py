@@ -766,17 +766,17 @@ class Pozyx(RangingRadio):
             await self._pace()
             return await self._range_once(peer_id)
 
-    async def _range_samples(self, peer_id: int, samples: int) -> list[float]:
+    async def _range_samples(self, peer_id: int, samples: int) -> list[tuple[float, float]]:
         if not 0 <= peer_id <= 0xFFFF:
             raise ValueError(f"peer id must be 0..0xffff, got {peer_id}")
-        ranges_m: list[float] = []
+        ranges_m: list[tuple[float, float]] = []
         failures = 0
         async with self._lock:
             self._check_up()
             for _ in range(samples):
                 await self._pace()
                 try:
-                    ranges_m.append(await self._range_once(peer_id))
+                    ranges_m.append((await self._range_once(peer_id), self.now_s()))
                     failures = 0
                 except DeviceDisconnected:
                     break
@@ -849,6 +849,7 @@ class Pozyx(RangingRadio):
         if from_id == to_id:
             raise ValueError(f"cannot range from 0x{from_id:04x} to itself")
         ranges_m: list[float] = []
+        stamps_s: list[float] = []
         failures = 0
         try:
             async with asyncio.timeout(timeout_s), self._lock:
@@ -856,6 +857,7 @@ class Pozyx(RangingRadio):
                 while len(ranges_m) < samples and failures < self.config.max_consecutive_failures:
                     try:
                         ranges_m.append(await self._remote_range_once(from_id, to_id))
+                        stamps_s.append(self.now_s())
                         failures = 0
                     except DeviceDisconnected:
                         raise
@@ -869,4 +871,5 @@ class Pozyx(RangingRadio):
         if not ranges_m:
             return None
         mean_m, spread_m = average_ranges(np.asarray(ranges_m, dtype=np.float64))
-        return RangeReading(to_id, float(mean_m), float(spread_m), len(ranges_m), self.now_s())
+        return RangeReading(to_id, float(mean_m), float(spread_m), len(ranges_m), self.now_s(),
+                            sum(stamps_s) / len(stamps_s))  # fmt: skip

@@ -181,18 +181,18 @@ class SimRadio(RangingRadio):
     async def _read_settings(self) -> UwbSettings:
         return SIM_UWB_SETTINGS
 
-    async def _range_samples(self, peer_id: int, samples: int) -> list[float]:
+    async def _range_samples(self, peer_id: int, samples: int) -> list[tuple[float, float]]:
         if not self._sim.has_robot(peer_id):
             return []  # nobody answers on that id, as with a real radio
         t0 = self._sim.t_s
-        out: list[float] = []
+        out: list[tuple[float, float]] = []
         for k in range(samples):
             # Each exchange takes one ranging period; it sees the poses at its own time.
             await self._sim.wait_until(t0 + (k + 1) * self._period_s)
             r = self._sim.uwb_sample(self._id, peer_id)
             self.counters.frames += 1
             if r is not None:
-                out.append(r)
+                out.append((r, self._sim.t_s))
         return out
 
 
