@@ -54,7 +54,7 @@ SIM_T_S: list[float] = []
 
 
 async def _probed_step(sim: Simulation, pace: Clock) -> None:
-    """teamd.mission._step_simulation with the physics' delay behind the pace clock sampled."""
+    """teamd.mission.step_simulation with the physics' delay behind the pace clock sampled."""
 
     async def sample() -> None:
         while True:
@@ -69,7 +69,7 @@ async def _probed_step(sim: Simulation, pace: Clock) -> None:
         sampler.cancel()
 
 
-_STEP = mission_mod._step_simulation
+_STEP = mission_mod.step_simulation
 
 
 class Traffic:
@@ -147,7 +147,7 @@ def main() -> None:
             return agent_config(**kw, range_bias=a.range_bias)
 
         mission_mod.AgentConfig = with_bias  # type: ignore[misc,assignment]
-    mission_mod._step_simulation = _probed_step
+    mission_mod.step_simulation = _probed_step
 
     with tempfile.TemporaryDirectory() as tmp:
         s = MissionSettings(
