@@ -359,3 +359,30 @@ async def _run_sim(task, sim, clock) -> None:  # type: ignore[no-untyped-def]
         sim.step()
         await clock.advance(0.025)
     await asyncio.wait_for(task, 5.0)
+
+
+async def test_a_round_is_fused_at_the_odometry_instant_it_predicted_to() -> None:
+    """_predict_now reads the base and predicts both filters to that reading: the round's
+    ranges are brought to that instant, and the state they are fused into is there too."""
+    from teamd.teamfilter import TeamMember
+
+    agent = _team_agent()
+    sim = agent.devices.base._sim
+    assert agent.adopt_team_state(_state_msg(10.0))
+    assert agent.team is not None
+    me = TeamMember(agent.team, 1)
+    agent._team_me = me
+    o0 = sim.odometry(1)
+    me.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
+    agent.localizer.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
+    x_team, x_own = agent.team.pose(1).x_m, agent.pose.x_m
+    sim.set_command(1, 0.2, 0.0)
+    for _ in range(10):
+        sim.step()
+    stamp = await agent._predict_now()
+    assert stamp == pytest.approx(sim.t_s)
+    moved = sim.odometry(1).x_m - o0.x_m
+    assert moved == pytest.approx(0.04, abs=0.005)
+    assert agent.team.pose(1).x_m - x_team == pytest.approx(moved * math.cos(0.1), abs=1e-3)
+    assert agent.pose.x_m - x_own == pytest.approx(moved, abs=1e-3)
+    assert agent._odo_history.at(stamp, 0.0) is not None

@@ -125,9 +125,9 @@ async def test_the_team_filter_travels_with_the_turn_and_localises(tmp_path: Pat
     """estimator "team" (the TDMA default): each mover continues the joint filter the previous
     one published, fusing every round of its window, moving or standing.
 
-    Measured (corridor, 120 simulated s at 10x): RMSE 0.021 m, max 0.049 m, 17 rounds fused
-    per robot, one late hand-over (the very first window); the per-robot EKF on the same run:
-    RMSE 0.067 m, max 0.150 m."""
+    Measured (corridor, 120 simulated s at 10x): RMSE 0.018 m, max 0.043 m, one late
+    hand-over (the very first window); the per-robot EKF on the same run: RMSE 0.070 m, max
+    0.173 m."""
     settings = MissionSettings(
         world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
         progress=False, write_logs=False,
@@ -143,6 +143,31 @@ async def test_the_team_filter_travels_with_the_turn_and_localises(tmp_path: Pat
         assert c["team_states_bad"] == 0, (rid, c)
     # one robot built the first joint state; everyone else continued it
     assert sum(_dig(m, "agents", r, "counters", "team_rebuilds") for r in "0123") == 1
+
+
+@pytest.mark.slow
+async def test_with_exact_sensors_the_team_filter_stays_exact(tmp_path: Path) -> None:
+    """Exact UWB, odometry and gyro leave the joint filter nothing to be wrong about but its
+    timing: when a round is fused, which instant a burst belongs to, where the mover stood
+    when it handed over. Any error there shows up here as drift of the whole team.
+
+    Measured (corridor, 120 simulated s at 10x): RMSE 2.5 mm, max 9.4 mm; before those three
+    were fixed (the hand-over before the base came to rest, rounds fused up to an odometry
+    period behind, bursts stamped at the call's middle): RMSE 21 mm, max 45 mm."""
+    from teamd.sim.robot import SimParams
+
+    exact = SimParams(uwb_sigma_m=0.0, odom_noise_var_m2=0.0, gyro_noise_radps_rt_hz=0.0)
+    settings = MissionSettings(
+        world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
+        progress=False, write_logs=False, sim=exact,
+    )  # fmt: skip
+    m = (await mission(settings)).metrics
+    assert m["localization"]["overall"]["rmse_m"] < 0.008, m["localization"]["overall"]
+    for rid in ("0", "1", "2", "3"):
+        assert m["localization"][rid]["max_m"] < 0.02, (rid, m["localization"][rid])
+        c = _dig(m, "agents", rid, "counters")
+        assert c["team_settle_late"] == 0, (rid, c)
+        assert c["team_rounds"] >= 10, (rid, c)
 
 
 @pytest.mark.slow
