@@ -1206,7 +1206,10 @@ class Agent:
         self._pose_seq += 1
         return PoseMsg(
             robot=self.id,
-            t=self.clock.now(),
+            # the estimate's own instant (its last odometry), not the send time: a moving
+            # anchor taken where it was, but stamped up to an odometry period later, puts
+            # every robot that ranges to it behind itself (concurrent mode: the whole team)
+            t=p.stamp_s,
             x=p.x_m,
             y=p.y_m,
             theta=p.theta_rad,

@@ -386,3 +386,15 @@ async def test_a_round_is_fused_at_the_odometry_instant_it_predicted_to() -> Non
     assert agent.team.pose(1).x_m - x_team == pytest.approx(moved * math.cos(0.1), abs=1e-3)
     assert agent.pose.x_m - x_own == pytest.approx(moved, abs=1e-3)
     assert agent._odo_history.at(stamp, 0.0) is not None
+
+
+def test_a_pose_report_carries_the_instant_of_its_estimate() -> None:
+    # a moving anchor is placed at its report's stamp: stamped at the send time instead, its
+    # position would be up to an odometry period old there (0.05 s x 0.22 m/s = 11 mm behind)
+    agent = _team_agent()
+    agent.localizer.predict((0.0, 0.0, 0.0), 3.00)
+    agent.localizer.predict((0.011, 0.0, 0.0), 3.05)
+    assert agent.clock.now() != pytest.approx(3.05)
+    msg = agent.pose_msg()
+    assert msg.t == pytest.approx(3.05)
+    assert msg.x == pytest.approx(agent.pose.x_m)
