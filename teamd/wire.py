@@ -532,11 +532,14 @@ def decode(key: str, payload: bytes, keys: Keys) -> Message:
         raise InvalidMessage(
             DropReason.VERSION, f"schema version {version!r}, expected {SCHEMA_VERSION}", key=key
         )
-    if _has_non_finite(obj):
-        raise InvalidMessage(DropReason.NAN, "NaN or inf in the message", key=key)
     try:
+        # allow_inf_nan=False: a message that validates holds no NaN or inf anywhere, so the
+        # walk over every value is only needed to name why one failed (NaN where an int
+        # belongs fails as a type error); it cost a quarter of a decode
         msg: Message = model.model_validate(obj, strict=True)
     except ValidationError as exc:
+        if _has_non_finite(obj):
+            raise InvalidMessage(DropReason.NAN, "NaN or inf in the message", key=key) from None
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "message"
         detail = f"{model.__name__}.{where}: {first['msg']}"
