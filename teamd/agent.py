@@ -19,10 +19,8 @@ configuration alone.
 from __future__ import annotations
 
 import asyncio
-import bisect
 import logging
 import math
-from collections import deque
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, replace
 
@@ -38,6 +36,7 @@ from teamd.localize import (
     Localizer,
     OdomNoise,
     PoseEstimate,
+    PoseHistory,
     RangeBias,
     anchor_at_instant,
     burst_sigma,
@@ -174,40 +173,6 @@ class NeighbourTable:
 
     def __len__(self) -> int:
         return len(self._by_id)
-
-
-class PoseHistory:
-    """Timestamped pose estimates, for matching LiDAR scans to poses (the paper's sync timeout)."""
-
-    def __init__(self, maxlen: int = 256) -> None:
-        self._t: deque[float] = deque(maxlen=maxlen)
-        self._p: deque[tuple[float, float, float]] = deque(maxlen=maxlen)
-
-    def append(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        if self._t and t_s < self._t[-1]:
-            return
-        self._t.append(t_s)
-        self._p.append(pose)
-
-    def at(self, t_s: float, tolerance_s: float) -> tuple[float, float, float] | None:
-        """The pose at ``t_s``, interpolated between neighbours no further than ``tolerance_s``."""
-        if not self._t:
-            return None
-        ts = list(self._t)
-        i = bisect.bisect_left(ts, t_s)
-        if i < len(ts) and ts[i] == t_s:
-            return self._p[i]
-        before = i - 1 if i > 0 else None
-        after = i if i < len(ts) else None
-        if before is not None and after is not None:
-            t0, t1 = ts[before], ts[after]
-            if t_s - t0 <= tolerance_s and t1 - t_s <= tolerance_s:
-                a = (t_s - t0) / (t1 - t0)
-                p0, p1 = self._p[before], self._p[after]
-                dth = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
-                return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
-        best = min((j for j in (before, after) if j is not None), key=lambda j: abs(ts[j] - t_s))
-        return self._p[best] if abs(ts[best] - t_s) <= tolerance_s else None
 
 
 @dataclass(frozen=True, slots=True)

@@ -57,7 +57,6 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from teamd.agent import PoseHistory
 from teamd.errors import ConfigError, MeshError
 from teamd.eval import metrics as em
 from teamd.eval.slam import (
@@ -69,7 +68,7 @@ from teamd.eval.slam import (
     run_rbpf_slam,
 )
 from teamd.grid import GridConfig, OccupancyGrid, TruthGrid, compare_maps, merge
-from teamd.localize import Localizer
+from teamd.localize import Localizer, PoseHistory
 from teamd.mission import MissionSettings, mission
 from teamd.sim.export import write_carmen
 from teamd.sim.logs import RobotLog, SensorLog, read_sensor_log

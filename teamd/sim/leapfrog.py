@@ -35,6 +35,7 @@ from teamd.localize import (
     Localizer,
     OdomNoise,
     PoseEstimate,
+    PoseHistory,
     anchor_at_instant,
     average_ranges,
     burst_sigma,
@@ -62,6 +63,10 @@ __all__ = [
 FloatArray = npt.NDArray[np.float64]
 
 _CHI2_2_95 = 5.991  # χ²(2) 95 % quantile: a single 2-D NEES sample's bound
+
+
+# a hop's odometry at 20 Hz: a 16-robot hop drives 16 m, about 90 s
+_HOP_ODOM_MAX = 1 << 14
 
 
 def matched_noise(params: SimParams) -> OdomNoise:
@@ -403,7 +408,7 @@ class _Harness:
         self._next_odom_s = 0.0
         self.mover: int | None = None
         self.path: list[tuple[float, float]] = []
-        self.odo_hist: list[tuple[float, tuple[float, float, float]]] = []
+        self.odo_hist = PoseHistory(_HOP_ODOM_MAX)
         self.result = LeapfrogResult(cfg)
 
     # -- plumbing ---------------------------------------------------------------------------
@@ -442,7 +447,7 @@ class _Harness:
         if self.mover is not None and t >= self._next_odom_s - 1e-9:
             self._next_odom_s += self.odom_period_s
             q = self._odom(self.mover)
-            self.odo_hist.append((t, q))
+            self.odo_hist.append(t, q)
             self.loc[self.mover].predict(q, t)
 
     def _standing_predict(self) -> None:
@@ -465,27 +470,6 @@ class _Harness:
             if r is not None and math.isfinite(r) and r >= 0.0:
                 out.append(r)
         return out
-
-    def _odo_at(self, t_s: float) -> tuple[float, float, float] | None:
-        """Raw odometry of the mover at ``t_s``, interpolated (the agent's PoseHistory.at)."""
-        h = self.odo_hist
-        if not h:
-            return None
-        if t_s >= h[-1][0]:
-            return h[-1][1] if t_s - h[-1][0] <= 0.25 else None
-        lo, hi = 0, len(h) - 1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if h[mid][0] <= t_s:
-                lo = mid
-            else:
-                hi = mid
-        (t0, p0), (t1, p1) = h[lo], h[hi]
-        if t_s < t0:
-            return p0 if t0 - t_s <= 0.25 else None
-        a = (t_s - t0) / max(t1 - t0, 1e-12)
-        dth = math.remainder(p1[2] - p0[2], 2.0 * math.pi)
-        return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
 
     # -- ranging (Agent._range_until / _apply_ranges) ---------------------------------------
     def _round(self, moving: bool) -> tuple[list[RangeStop], FloatArray, FloatArray] | None:
@@ -540,7 +524,7 @@ class _Harness:
         a = (anchor.x_m, anchor.y_m)
         if self.cfg.estimator == "paper":
             return a
-        q0, q1 = self._odo_at(t_mid), self._odo_at(t_to)
+        q0, q1 = self.odo_hist.at(t_mid, 0.25), self.odo_hist.at(t_to, 0.25)
         if q0 is None or q1 is None:
             return a
         return anchor_at_instant(a, odom_displacement(q0, q1, pose.theta_rad))
@@ -561,7 +545,7 @@ class _Harness:
         path.append(self.route.offset(s_goal - 0.5, 0.5 * lane))
         path.append(self.route.offset(s_goal, lane))
         self.mover, self.path = k, path
-        self.odo_hist = []
+        self.odo_hist = PoseHistory(_HOP_ODOM_MAX)
         self._next_odom_s = self.sim.t_s
         t_end = self.sim.t_s + self.cfg.hop_timeout_s
         self._tick()
