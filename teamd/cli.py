@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import typer
+from pydantic import ValidationError
 
 from teamd.errors import TeamdError
 from teamd.signals import run_until_signalled
@@ -160,6 +161,16 @@ def eval_(
     speedup: Annotated[float, typer.Option(help="Simulated s per real s (0: default).")] = 0.0,
     jobs: Annotated[int, typer.Option(help="Missions / rbpf-slam runs at once (0: 2).")] = 0,
     no_slam: Annotated[bool, typer.Option("--no-slam", help="Skip the MRPT rows.")] = False,
+    odometry: Annotated[
+        str,
+        typer.Option(
+            help="paper (Table II, near exact) or budget (1 % wheel scale, 0.05 °/s gyro bias; "
+            "--docs writes docs/RESULTS_budget.md)"
+        ),
+    ] = "paper",
+    worlds: Annotated[str, typer.Option(help="Comma-separated worlds (default: all 3).")] = "",
+    modes: Annotated[str, typer.Option(help="tdma,concurrent or one of them.")] = "",
+    estimators: Annotated[str, typer.Option(help="Of paper,ekf,team (default: all).")] = "",
     verbose: Verbose = 0,
 ) -> None:
     """Run the paper's experiment matrix against MRPT's rbpf-slam and write RESULTS.md."""
@@ -179,15 +190,27 @@ def eval_(
         extra["speedup"] = speedup
     if jobs > 0:
         extra["jobs"] = jobs
+    extra["odometry"] = odometry
+    if odometry == "budget":
+        extra["slam_diagnosis"] = False  # the proposals' comparison is made on the paper's
+    for name, value in (("worlds", worlds), ("modes", modes), ("estimators", estimators)):
+        if value:
+            extra[name] = tuple(v.strip() for v in value.split(",") if v.strip())
     try:
         s = (
             EvalSettings.quick_subset(out or Path("teamd-eval-quick"), **extra)
             if quick
             else EvalSettings(out_dir=out or Path("teamd-eval"), **extra)
         )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        typer.echo(f"teamd eval: bad setting {where}: {first['msg']}", err=True)
+        raise typer.Exit(2) from exc
+    try:
         md = run(s)
         if docs:
-            md = publish(md, Path("docs"))
+            md = publish(md, Path("docs"), "RESULTS" if odometry == "paper" else "RESULTS_budget")
     except TeamdError as exc:
         typer.echo(f"teamd eval: {exc}", err=True)
         raise typer.Exit(1) from exc

@@ -76,6 +76,55 @@ def test_sim_rejects_bad_mode() -> None:
     assert "tdma or concurrent" in res.output
 
 
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--odometry", "sloppy"], "odometry"),
+        (["--modes", "tdma,flying"], "modes.1"),
+        (["--estimators", "paper,kalman"], "estimators.1"),
+    ],
+)
+def test_eval_rejects_bad_settings_before_running(
+    args: list[str], named: str, tmp_path: Path
+) -> None:
+    res = runner.invoke(app, ["eval", "--out", str(tmp_path / "ev"), *args])
+    assert res.exit_code == 2, res.output
+    assert f"bad setting {named}" in res.output
+    assert not (tmp_path / "ev").exists()  # nothing ran
+
+
+def test_eval_budget_settings_and_where_they_publish(tmp_path: Path) -> None:
+    from teamd.eval.harness import (
+        SLAM_MOTION_MODEL,
+        SLAM_MOTION_MODEL_BUDGET,
+        EvalSettings,
+        publish,
+    )
+
+    paper = EvalSettings()
+    assert paper.sim_params() is None
+    assert paper.slam_motion() == SLAM_MOTION_MODEL
+    budget = EvalSettings(odometry="budget")
+    sim = budget.sim_params()
+    assert sim is not None
+    assert (sim.wheel_scale_error_sigma, sim.gyro_bias_radps) == pytest.approx(
+        (0.01, np.radians(0.05))
+    )
+    # RBPF's model follows the odometry: about twice its error per metre
+    assert budget.slam_motion() == SLAM_MOTION_MODEL_BUDGET
+    assert SLAM_MOTION_MODEL_BUDGET[0] == pytest.approx(2 * sim.wheel_scale_error_sigma)
+    assert EvalSettings(odometry="budget", slam_motion_model=None).slam_motion() is None
+    # a results directory published under its own name, figure links rewritten
+    res = tmp_path / "ev"
+    (res / "figures").mkdir(parents=True)
+    (res / "figures" / "a.png").write_bytes(b"png")
+    (res / "RESULTS.md").write_text("![a](figures/a.png)\n")
+    out = publish(res / "RESULTS.md", tmp_path / "docs", "RESULTS_budget")
+    assert out == tmp_path / "docs" / "RESULTS_budget.md"
+    assert out.read_text() == "![a](results_budget/figures/a.png)\n"
+    assert (tmp_path / "docs" / "results_budget" / "figures" / "a.png").read_bytes() == b"png"
+
+
 def test_status_reads_a_live_sink(tmp_path: Path) -> None:
     from teamd.mesh import free_tcp_port
 

@@ -51,7 +51,7 @@ from concurrent.futures import (
 )
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -71,7 +71,9 @@ from teamd.grid import GridConfig, OccupancyGrid, TruthGrid, compare_maps, merge
 from teamd.localize import Localizer, PoseHistory
 from teamd.mission import MissionSettings, mission
 from teamd.sim.export import write_carmen
+from teamd.sim.leapfrog import drift_params
 from teamd.sim.logs import RobotLog, SensorLog, read_sensor_log
+from teamd.sim.robot import SimParams
 from teamd.sim.world import World, load_world
 from teamd.teamfilter import TeamFilter, TeamMember
 
@@ -101,6 +103,9 @@ ODOMETRY_LABEL = "odometry"
 # (CActionRobotMovement2D's Gaussian model: a1 m/m, a2 m/rad, a3 rad/m, a4 rad/rad, floors
 # m and deg). MRPT's default (1 %, 1°/m) is 20 times the simulator's odometry error.
 SLAM_MOTION_MODEL = (0.005, 0.01, 0.00175, 0.01, 0.005, 0.05)
+# With odometry "budget" (1 % wheel scale per robot, gyro bias 0.05 °/s, about 0.23 °/m at the
+# Burger's 0.22 m/s), the same rule: about twice that, 2 %·d and 0.45 °/m.
+SLAM_MOTION_MODEL_BUDGET = (0.02, 0.01, 0.0079, 0.01, 0.005, 0.05)
 
 
 class EvalSettings(BaseModel):
@@ -114,6 +119,12 @@ class EvalSettings(BaseModel):
     duration_s: float = Field(1500.0, gt=0)
     speedup: float = Field(40.0, gt=0)
     seed: int = Field(0, ge=0)
+    # The simulated robots' odometry. "paper": the simulator's defaults, the paper's Table II
+    # ("odometry variance 0.01 mm", near exact, no systematic error). "budget": the drift
+    # issue's realistic errors, a real Burger's: 1 % wheel-radius scale error per robot and a
+    # gyro bias of 0.05 °/s (teamd.sim.leapfrog.drift_params). The TEAM agents keep their
+    # hardware defaults either way; RBPF's motion model follows (SLAM_MOTION_MODEL_BUDGET).
+    odometry: Literal["paper", "budget"] = "paper"
     # ``team`` (the joint team filter) runs in TDMA only; concurrent missions skip it.
     estimators: tuple[Estimator, ...] = ("paper", "ekf", "team")
     lidar_rates_hz: tuple[float, ...] = (5.0, 0.1)
@@ -134,6 +145,16 @@ class EvalSettings(BaseModel):
     map_checkpoints: int = Field(25, ge=2)
     quick: bool = False
     command: str = ""  # recorded in RESULTS.md; the CLI fills it in
+
+    def sim_params(self) -> SimParams | None:
+        """The missions' simulator parameters (None: the simulator's defaults)."""
+        return drift_params() if self.odometry == "budget" else None
+
+    def slam_motion(self) -> tuple[float, float, float, float, float, float] | None:
+        """RBPF's motion model: the configured one, the budget's if left at the default."""
+        if self.odometry == "budget" and self.slam_motion_model == SLAM_MOTION_MODEL:
+            return SLAM_MOTION_MODEL_BUDGET
+        return self.slam_motion_model
 
     @classmethod
     def quick_subset(cls, out_dir: Path = Path("teamd-eval-quick"), **kw: Any) -> EvalSettings:
@@ -848,6 +869,7 @@ def _mission(s: EvalSettings, world: str, est: Estimator, mode: Mode, hz: float)
         out_dir=out,
         progress=False,
         sample_hz=10.0,
+        sim=s.sim_params(),
     )
     log.info("mission %s", out.name)
     for attempt in (1, 2):
@@ -930,7 +952,7 @@ def _slam_settings(s: EvalSettings, cfg: _SlamConfig, max_range_m: float = 3.5) 
     return SlamSettings(
         particles=cfg.particles,
         pf_algorithm=cfg.pf_algorithm,
-        motion_model=s.slam_motion_model if cfg.matched_motion else None,
+        motion_model=s.slam_motion() if cfg.matched_motion else None,
         max_range_m=max_range_m,
     )
 
@@ -1112,7 +1134,7 @@ def run(s: EvalSettings) -> Path:
     results: dict[str, Any] = {
         "settings": json.loads(s.model_dump_json()),
         "slam_settings": SlamSettings(
-            pf_algorithm=s.slam_pf_algorithm, motion_model=s.slam_motion_model
+            pf_algorithm=s.slam_pf_algorithm, motion_model=s.slam_motion()
         ).model_dump(),
         "slam_diagnosis": sorted(diagnosis, key=lambda d: (d["pf_algorithm"], d["matched"])),
         "command": s.command or _default_command(s),
@@ -1136,7 +1158,7 @@ def _queue_slam(
     slam_logs: dict[_SlamConfig, SensorLog],
 ) -> None:
     slog = read_sensor_log(run_.out_dir / "logs")
-    matched = s.slam_motion_model is not None
+    matched = s.slam_motion() is not None
     cfgs = [
         _SlamConfig(run_.key, particles, hz, s.slam_pf_algorithm, matched)
         for particles, hz in _slam_configs(s)
@@ -1553,13 +1575,14 @@ def write_report(
         "",
         f"Matrix: worlds {', '.join(st['worlds'])}; {st['robots']} robots; "
         f"{st['duration_s']:g} simulated s at {st['speedup']:g}× speed-up; seed {st['seed']}; "
+        f"{_ODOMETRY_TEXT[st.get('odometry', 'paper')]}; "
         f"estimators {', '.join(st['estimators'])}; LiDAR "
         f"{', '.join(f'{h:g}' for h in st['lidar_rates_hz'])} Hz; modes {', '.join(st['modes'])}; "
         f"SLAM: MRPT rbpf-slam, PF_algorithm {st['slam_pf_algorithm']}, "
         f"{', '.join(str(p) for p in st['slam_particles'])} particles, on the "
         f"`{REFERENCE_ESTIMATOR}` runs' sensor logs, filter and map update every "
         f"{slam_st.get('localize_lin_m', '?')} m / {slam_st.get('localize_ang_deg', '?')}° of "
-        f"odometry, motion model {_motion_text(st.get('slam_motion_model'))}. `team` (the "
+        f"odometry, motion model {_motion_text(slam_st.get('motion_model'))}. `team` (the "
         "joint team filter) runs in TDMA only. The targets take teamd's best estimator per "
         f"world and mode ({' or '.join(f'`{e}`' for e in TEAMD_ESTIMATORS)}, the lower "
         f"localization RMSE). {st['jobs']} jobs at a time. Total wall time "
@@ -1793,6 +1816,13 @@ def write_report(
     return path
 
 
+_ODOMETRY_TEXT: Final = {
+    "paper": "odometry as in the paper's Table II (near exact, no systematic error)",
+    "budget": "odometry with a real Burger's errors (1 % wheel-radius scale error per robot, "
+    "gyro bias 0.05 °/s ± 0.02 °/s)",
+}
+
+
 def _motion_text(model: Sequence[float] | None) -> str:
     if not model:
         return "MRPT's default"
@@ -1862,15 +1892,17 @@ def _diagnosis_section(results: dict[str, Any]) -> list[str]:
     return md
 
 
-def publish(results_md: Path, docs_dir: Path) -> Path:
-    """Copy RESULTS.md and its figures into ``docs_dir`` (``docs/RESULTS.md``,
-    ``docs/results/figures/``), rewriting the figure links; returns the new RESULTS.md."""
+def publish(results_md: Path, docs_dir: Path, stem: str = "RESULTS") -> Path:
+    """Copy RESULTS.md and its figures into ``docs_dir`` (``docs/<stem>.md``,
+    ``docs/<stem lower-cased>/figures/``; ``docs/RESULTS.md`` and ``docs/results/figures/``
+    by default), rewriting the figure links; returns the new file."""
+    sub = stem.lower()
     fig_src = results_md.parent / "figures"
-    fig_dst = docs_dir / "results" / "figures"
+    fig_dst = docs_dir / sub / "figures"
     fig_dst.mkdir(parents=True, exist_ok=True)
     for png_path in sorted(fig_src.glob("*.png")):
         shutil.copy2(png_path, fig_dst / png_path.name)
-    text = results_md.read_text().replace("](figures/", "](results/figures/")
-    out = docs_dir / "RESULTS.md"
+    text = results_md.read_text().replace("](figures/", f"]({sub}/figures/")
+    out = docs_dir / f"{stem}.md"
     out.write_text(text)
     return out
