@@ -186,9 +186,9 @@ class _Obs:
 
 
 _HANDOVER_REAL_S = 0.1  # the least real time a mover waits for its predecessor's joint state
-# below these the base counts as at rest: far under a Burger's slowest drive, far over its
-# encoder quantisation and the gyro's noise (0.01 °/s/√Hz)
-_REST_MPS = 1e-3
+# below these the base counts as at rest: well under a Burger's slowest drive, ~10 encoder
+# ticks per 50 ms poll (a holding servo jitters one or two), far over the gyro's noise
+_REST_MPS = 5e-3
 _REST_RADPS = 0.02
 
 
@@ -314,6 +314,7 @@ class Agent:
         self._latest_scan: Scan | None = None
         self._last_integrated: tuple[float, float, float] | None = None
         self._pose_seq = 0
+        self._pose_t = -math.inf  # the last report's stamp: reports never go back in time
         self._window = 0
         self._last_stop_window: int | None = None
         self.drive = DriveParams(max_v_mps=devices.base.max_v_mps)
@@ -423,7 +424,7 @@ class Agent:
         if self.id in f and not self.moving:
             # a sender that missed this robot's last window holds it where it was before
             self._team_refresh_self(f)
-            self._take_team_pose(self.clock.now())
+            self._take_team_pose()
         return True
 
     def _team_refresh_self(self, f: TeamFilter) -> None:
@@ -431,11 +432,15 @@ class Agent:
         if f.refresh(self.id, (p.x_m, p.y_m, p.theta_rad), p.covariance):
             self.counters.team_refreshed += 1
 
-    def _take_team_pose(self, stamp_s: float) -> None:
+    def _take_team_pose(self, stamp_s: float | None = None) -> None:
+        """This robot's own estimate becomes its block of the joint state, at ``stamp_s`` (by
+        default the instant of the odometry both filters last took: a later stamp on an
+        older odometry would let the next reading count as older than the pose)."""
         assert self.team is not None
         p = self.team.pose(self.id)
-        self.localizer.reset((p.x_m, p.y_m, p.theta_rad), p.covariance, stamp_s, "fix")
-        self.history.append(stamp_s, (p.x_m, p.y_m, p.theta_rad))
+        t = self.localizer.pose.stamp_s if stamp_s is None else stamp_s
+        self.localizer.reset((p.x_m, p.y_m, p.theta_rad), p.covariance, t, "fix")
+        self.history.append(t, (p.x_m, p.y_m, p.theta_rad))
 
     async def _team_begin(self, slot: Slot) -> None:
         """At the start of this robot's window: wait (bounded) for the joint state its
@@ -515,8 +520,7 @@ class Agent:
         along its drive: the next movers trilaterated against that and the whole team drifted
         with it (lavatube, 25 min: every robot 0.7 m off at the end, all the same way).
         """
-        me = self._team_me
-        assert me is not None
+        assert self._team_me is not None
         period = 1.0 / self.config.odom_rate_hz
         # half of what is left of the buffer: the hand-over must still reach the next mover
         deadline = self.clock.now() + 0.5 * max(0.0, end_s - self.clock.now())
@@ -530,7 +534,7 @@ class Agent:
                 log.debug("robot %d settle: %s", self.id, exc)
                 odom = None
             if odom is not None:
-                me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
+                self._apply_odometry(odom)
                 still = abs(odom.v_mps) < _REST_MPS and abs(odom.w_radps) < _REST_RADPS
                 if still:
                     return
@@ -591,12 +595,19 @@ class Agent:
                 log.debug("robot %d odometry: %s", self.id, exc)
                 await self.clock.sleep(period)
                 continue
-            self._odo_history.append(odom.stamp_s, (odom.x_m, odom.y_m, odom.theta_rad))
-            est = self.localizer.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
-            if self._team_me is not None:
-                self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
-            self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
+            self._apply_odometry(odom)
             await self.clock.sleep(period)
+
+    def _apply_odometry(self, odom: Odometry) -> None:
+        """One odometry reading into every estimator this robot runs, and its histories. All
+        readers go through here, so the per-robot filter and the joint one stay at the same
+        reading (a reset of one to the other's pose is then consistent)."""
+        q = (odom.x_m, odom.y_m, odom.theta_rad)
+        self._odo_history.append(odom.stamp_s, q)
+        est = self.localizer.predict(q, odom.stamp_s)
+        if self._team_me is not None:
+            self._team_me.predict(q, odom.stamp_s)
+        self.history.append(est.stamp_s, (est.x_m, est.y_m, est.theta_rad))
 
     # -- initialisation (paper §III-A) --------------------------------------------------------
     async def _own_init_window(self, need_s: float) -> float:
@@ -853,12 +864,14 @@ class Agent:
             finally:
                 if self._team_me is not None:
                     task = asyncio.current_task()
-                    if task is None or not task.cancelling():
-                        # (a cancelled daemon's simulated time may no longer advance)
-                        await self._team_settle(slot.end_s)
-                    self._take_team_pose(self.clock.now())
-                    self._team_end(self.clock.now())
-                    self._team_me = None
+                    try:
+                        if task is None or not task.cancelling():
+                            # (a cancelled daemon's simulated time may no longer advance)
+                            await self._team_settle(slot.end_s)
+                    finally:
+                        self._take_team_pose()
+                        self._team_end(self.clock.now())
+                        self._team_me = None
             await self.clock.sleep_until(slot.end_s)
 
     def _target_heading(self) -> float:
@@ -1026,13 +1039,9 @@ class Agent:
             self.counters.device_errors += 1
             log.debug("robot %d odometry for a round: %s", self.id, exc)
             return None
-        q = (odom.x_m, odom.y_m, odom.theta_rad)
-        self._odo_history.append(odom.stamp_s, q)
-        est = self.localizer.predict(q, odom.stamp_s)
-        if self._team_me is not None:
-            self._team_me.predict(q, odom.stamp_s)
-        self.history.append(odom.stamp_s, (est.x_m, est.y_m, est.theta_rad))
-        return odom.stamp_s
+        self._apply_odometry(odom)
+        # where the state is: a reading older than the odometry task's latest is skipped
+        return self.localizer.pose.stamp_s
 
     def _apply_ranges(self, obs: Sequence[_Obs], stamp_s: float | None = None) -> None:
         # the round's instant: the odometry just predicted to (the last range's end without)
@@ -1152,7 +1161,7 @@ class Agent:
         info = without_along_track(c.info, pose[2])
         if self.team.update_pose_info(self.id, z, info, self._aligner.settings.min_info):
             self.counters.lidar_aid_fused += 1
-            self._take_team_pose(now)
+            self._take_team_pose()
             return (float(c.pose[0]), float(c.pose[1]), float(c.pose[2]))
         return pose
 
@@ -1169,12 +1178,15 @@ class Agent:
         p = self.pose
         cov = p.covariance
         self._pose_seq += 1
+        # the estimate's own instant (its last odometry), not the send time: a moving anchor
+        # taken where it was, but stamped up to an odometry period later, puts every robot that
+        # ranges to it behind itself (concurrent mode: the whole team). Never older than the
+        # last report, which receivers would drop (a reset may be stamped ahead of a base's
+        # cached odometry).
+        self._pose_t = max(self._pose_t, p.stamp_s)
         return PoseMsg(
             robot=self.id,
-            # the estimate's own instant (its last odometry), not the send time: a moving
-            # anchor taken where it was, but stamped up to an odometry period later, puts
-            # every robot that ranges to it behind itself (concurrent mode: the whole team)
-            t=p.stamp_s,
+            t=self._pose_t,
             x=p.x_m,
             y=p.y_m,
             theta=p.theta_rad,

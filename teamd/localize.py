@@ -1652,8 +1652,15 @@ class PoseHistory:
         self._t: deque[float] = deque(maxlen=maxlen)
         self._p: deque[tuple[float, float, float]] = deque(maxlen=maxlen)
 
+    def __len__(self) -> int:
+        return len(self._t)
+
     def append(self, t_s: float, pose: tuple[float, float, float]) -> None:
-        if self._t and t_s < self._t[-1]:
+        """Add ``pose`` at ``t_s``; an older one is ignored, one at the same instant replaces
+        the last (a reset or a fix after the prediction it corrects)."""
+        if self._t and t_s <= self._t[-1]:
+            if t_s == self._t[-1]:
+                self._p[-1] = pose
             return
         self._t.append(t_s)
         self._p.append(pose)
@@ -1662,7 +1669,7 @@ class PoseHistory:
         """The pose at ``t_s``, interpolated between neighbours no further than ``tolerance_s``."""
         if not self._t:
             return None
-        ts = list(self._t)
+        ts = self._t  # bisect indexes the deque in place: no copy per lookup
         i = bisect.bisect_left(ts, t_s)
         if i < len(ts) and ts[i] == t_s:
             return self._p[i]
@@ -1683,7 +1690,8 @@ class OdometryLatch:
     """Successive raw odometry poses as increments, for a filter's ``predict``.
 
     :meth:`step` gives (dx_m, dy_m, dtheta_rad, dt_s) since the previous pose, in the previous
-    pose's frame; None for the first pose (it latches), one older than the last (skipped),
+    pose's frame; None for the first pose (it latches), one older than the last (skipped,
+    counted in ``counters["odom_stale"]``),
     a non-finite one (counted in ``counters["odom_rejected"]``) or a jump beyond
     ``max_step_m`` (a wheel-odometry reset or glitch: counted in ``counters["odom_jumps"]``
     and relatched)."""
@@ -1692,6 +1700,11 @@ class OdometryLatch:
         self.max_step_m = max_step_m
         self.pose: tuple[float, float, float] | None = None
         self._t: float | None = None
+
+    @property
+    def stamp_s(self) -> float | None:
+        """The instant of the last reading taken (None before the first)."""
+        return self._t
 
     def step(
         self, odom: Sequence[float], stamp_s: float, counters: dict[str, int]
@@ -1702,7 +1715,9 @@ class OdometryLatch:
             return None
         prev, prev_t = self.pose, self._t
         if prev_t is not None and stamp_s < prev_t:
-            return None  # read before the last one taken (two readers interleaved): stale
+            # read before the last one taken (two readers interleaved), or a clock stepped back
+            counters["odom_stale"] += 1
+            return None
         self.pose, self._t = (o[0], o[1], o[2]), float(stamp_s)
         if prev is None or prev_t is None:
             return None
@@ -1839,6 +1854,7 @@ def _counters() -> dict[str, int]:
         (
             "predictions",
             "odom_rejected",
+            "odom_stale",
             "odom_jumps",
             "updates",
             "fixes",

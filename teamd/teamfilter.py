@@ -526,7 +526,7 @@ class TeamMember:
         self._latch = OdometryLatch(max_odom_step_m)
         self._stamp = 0.0
         self._n_anchors = 0
-        self.counters = {"odom_rejected": 0, "odom_jumps": 0}
+        self.counters = {"odom_rejected": 0, "odom_jumps": 0, "odom_stale": 0}
 
     @property
     def pose(self) -> PoseEstimate:
@@ -534,9 +534,8 @@ class TeamMember:
 
     def predict(self, odom: tuple[float, float, float], stamp_s: float) -> PoseEstimate:
         """Apply the odometry increment since the previous call (the first call latches)."""
-        rejected = self.counters["odom_rejected"]
         inc = self._latch.step(odom, stamp_s, self.counters)
-        if self.counters["odom_rejected"] == rejected:
+        if self._latch.stamp_s == stamp_s:  # taken (not rejected, not stale)
             self._stamp = float(stamp_s)
         if inc is not None:
             self.team.predict(self.robot_id, *inc)

@@ -148,6 +148,17 @@ def test_pose_history_interpolates_within_tolerance() -> None:
     assert h.at(0.1, 0.0) == pytest.approx((1.0, 2.0, 0.2))
 
 
+def test_pose_history_replaces_a_pose_at_the_same_instant() -> None:
+    h = PoseHistory()
+    h.append(1.0, (0.0, 0.0, 0.0))
+    h.append(2.0, (1.0, 0.0, 0.0))  # the prediction
+    h.append(2.0, (1.2, 0.0, 0.0))  # the fix that corrects it, same instant
+    h.append(1.5, (9.0, 9.0, 0.0))  # older: ignored
+    assert h.at(2.0, 0.0) == (1.2, 0.0, 0.0)
+    assert h.at(1.5, 0.6) == pytest.approx((0.6, 0.0, 0.0))
+    assert len(h) == 2
+
+
 def test_pose_history_wraps_heading() -> None:
     h = PoseHistory()
     h.append(0.0, (0.0, 0.0, math.pi - 0.1))
@@ -336,6 +347,14 @@ async def test_the_hand_over_holds_the_mover_where_it_came_to_rest() -> None:
     # the team pose moved by the odometry's full displacement (heading 0.1 rad in the team)
     assert agent.team.pose(1).x_m - x0 == pytest.approx(moved * math.cos(0.1), abs=2e-3)
     assert agent.counters.team_settle_late == 0
+    # the robot's own filter took the same readings: taking the joint pose and then the next
+    # reading at rest must not count the last motion twice
+    agent._take_team_pose()
+    x_rest = agent.pose.x_m
+    assert x_rest == pytest.approx(agent.team.pose(1).x_m)
+    sim.step()
+    agent._apply_odometry(sim.odometry(1))
+    assert agent.pose.x_m == pytest.approx(x_rest, abs=1e-6)
     # a base that never reports rest costs half the time left, counted
     sim.set_command(1, 0.2, 0.0)
     sim.step()
@@ -398,3 +417,9 @@ def test_a_pose_report_carries_the_instant_of_its_estimate() -> None:
     msg = agent.pose_msg()
     assert msg.t == pytest.approx(3.05)
     assert msg.x == pytest.approx(agent.pose.x_m)
+    # a reset stamped ahead of the base's cached odometry must not send the reports back in
+    # time (receivers keep the newest and would drop them)
+    agent.localizer.reset((0.02, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-5]), 3.20, "fix")
+    assert agent.pose_msg().t == pytest.approx(3.20)
+    agent.localizer.reset((0.02, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-5]), 3.10, "fix")
+    assert agent.pose_msg().t == pytest.approx(3.20)

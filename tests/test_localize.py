@@ -545,6 +545,7 @@ def test_an_odometry_reading_older_than_the_last_is_skipped() -> None:
     assert loc.predict((0.1, 0.0, 0.0), 0.1).x_m == pytest.approx(0.2)
     assert loc.predict((0.3, 0.0, 0.0), 0.3).x_m == pytest.approx(0.3)
     assert (loc.counters["odom_rejected"], loc.counters["odom_jumps"]) == (0, 0)
+    assert loc.counters["odom_stale"] == 1
 
 
 # matches _drive's odometry: 3 % scale noise, 0.02 rad/m heading bias, 0.016 rad/√m noise

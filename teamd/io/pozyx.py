@@ -748,23 +748,25 @@ class Pozyx(RangingRadio):
                 await asyncio.sleep(wait_s)
         self._last_range_t = asyncio.get_running_loop().time()
 
-    async def _range_once(self, peer_id: int) -> float:
-        """One two-way range (hardware.md §1.6): clear, DO_RANGING, wait, GETRANGEINFO."""
+    async def _range_once(self, peer_id: int) -> tuple[float, float]:
+        """One two-way range (hardware.md §1.6): clear, DO_RANGING, wait, GETRANGEINFO; the
+        range in metres and ``now_s()`` when the exchange completed (before the readout)."""
         peer = struct.pack("<H", peer_id)
         await self._read(REG_INT_STATUS, 1)  # read-to-clear
         await self._call(FN_DO_RANGING, peer, 0)
         status = await self._wait_flag(INT_FUNC, self.config.ranging_timeout_s)
+        done_s = self.now_s()
         if status & INT_ERR:
             raise DeviceError(f"ranging to 0x{peer_id:04x} failed: {await self._error_message()}")
         info = decode_range_info(await self._call(FN_GET_RANGE_INFO, peer, RANGE_INFO.size))
-        return info.distance_mm / 1000.0
+        return info.distance_mm / 1000.0, done_s
 
     async def range_once(self, peer_id: int) -> float:
         """One raw two-way range to ``peer_id`` in metres; raises DeviceError/DeviceTimeout."""
         async with self._lock:
             self._check_up()
             await self._pace()
-            return await self._range_once(peer_id)
+            return (await self._range_once(peer_id))[0]
 
     async def _range_samples(self, peer_id: int, samples: int) -> list[tuple[float, float]]:
         if not 0 <= peer_id <= 0xFFFF:
@@ -776,7 +778,7 @@ class Pozyx(RangingRadio):
             for _ in range(samples):
                 await self._pace()
                 try:
-                    ranges_m.append((await self._range_once(peer_id), self.now_s()))
+                    ranges_m.append(await self._range_once(peer_id))
                     failures = 0
                 except DeviceDisconnected:
                     break
@@ -824,17 +826,18 @@ class Pozyx(RangingRadio):
             raw = await self._remote(peer_id, TX_REMOTE_READ, bytes((REG_UWB_CHANNEL, 4)), 4)
         return decode_uwb_settings(raw)
 
-    async def _remote_range_once(self, from_id: int, to_id: int) -> float:
+    async def _remote_range_once(self, from_id: int, to_id: int) -> tuple[float, float]:
         to = struct.pack("<H", to_id)
         await self._read(REG_INT_STATUS, 1)
         await self._remote_function(from_id, FN_DO_RANGING, to, 0)
         # The remote device sends its result back when done (POZYX-ARD doRemoteRanging).
         status = await self._wait_flag(INT_RX_DATA, self.config.ranging_timeout_s)
+        done_s = self.now_s()
         if status & INT_ERR:
             reason = await self._error_message()
             raise DeviceError(f"remote ranging 0x{from_id:04x}->0x{to_id:04x} failed: {reason}")
         raw = await self._remote_function(from_id, FN_GET_RANGE_INFO, to, RANGE_INFO.size)
-        return decode_range_info(raw).distance_mm / 1000.0
+        return decode_range_info(raw).distance_mm / 1000.0, done_s
 
     async def remote_range(
         self, from_id: int, to_id: int, samples: int = 10, timeout_s: float | None = 10.0
@@ -856,8 +859,9 @@ class Pozyx(RangingRadio):
                 self._check_up()
                 while len(ranges_m) < samples and failures < self.config.max_consecutive_failures:
                     try:
-                        ranges_m.append(await self._remote_range_once(from_id, to_id))
-                        stamps_s.append(self.now_s())
+                        r_m, done_s = await self._remote_range_once(from_id, to_id)
+                        ranges_m.append(r_m)
+                        stamps_s.append(done_s)
                         failures = 0
                     except DeviceDisconnected:
                         raise
