@@ -313,23 +313,30 @@ def test_a_state_that_missed_this_robots_window_does_not_move_it_back() -> None:
     assert agent.counters.team_refreshed == 1
 
 
+def _mover_in_its_window():  # type: ignore[no-untyped-def]
+    """Robot 1 of a simulated corridor, holding an adopted joint state, in its own window,
+    both filters latched at its odometry now."""
+    from teamd.teamfilter import TeamMember
+
+    agent = _team_agent()
+    sim = agent.devices.base._sim
+    assert agent.adopt_team_state(_state_msg(10.0))
+    assert agent.team is not None
+    agent._team_me = TeamMember(agent.team, 1)
+    o0 = sim.odometry(1)
+    agent._apply_odometry(o0)
+    return agent, sim, o0
+
+
 async def test_the_hand_over_holds_the_mover_where_it_came_to_rest() -> None:
     """The joint state is handed over with the odometry read once the base reports rest, not
     the odometry task's last prediction before the stop (which left every mover behind
     itself along its drive, and the team drifting with it)."""
     import asyncio
 
-    from teamd.teamfilter import TeamMember
-
-    agent = _team_agent()
-    sim = agent.devices.base._sim
+    agent, sim, o0 = _mover_in_its_window()
     clock = agent.clock
-    assert agent.adopt_team_state(_state_msg(10.0))
     assert agent.team is not None
-    me = TeamMember(agent.team, 1)
-    agent._team_me = me
-    o0 = sim.odometry(1)
-    me.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
     x0 = agent.team.pose(1).x_m
     sim.set_command(1, 0.2, 0.0)
     for _ in range(50):  # 1 s of driving; the odometry task predicted none of it
@@ -383,17 +390,8 @@ async def _run_sim(task, sim, clock) -> None:  # type: ignore[no-untyped-def]
 async def test_a_round_is_fused_at_the_odometry_instant_it_predicted_to() -> None:
     """_predict_now reads the base and predicts both filters to that reading: the round's
     ranges are brought to that instant, and the state they are fused into is there too."""
-    from teamd.teamfilter import TeamMember
-
-    agent = _team_agent()
-    sim = agent.devices.base._sim
-    assert agent.adopt_team_state(_state_msg(10.0))
+    agent, sim, o0 = _mover_in_its_window()
     assert agent.team is not None
-    me = TeamMember(agent.team, 1)
-    agent._team_me = me
-    o0 = sim.odometry(1)
-    me.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
-    agent.localizer.predict((o0.x_m, o0.y_m, o0.theta_rad), o0.stamp_s)
     x_team, x_own = agent.team.pose(1).x_m, agent.pose.x_m
     sim.set_command(1, 0.2, 0.0)
     for _ in range(10):
