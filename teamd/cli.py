@@ -204,7 +204,7 @@ def eval_(
         )
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
+        where = ".".join(str(p) for p in first["loc"]) or "settings"
         typer.echo(f"teamd eval: bad setting {where}: {first['msg']}", err=True)
         raise typer.Exit(2) from exc
     try:

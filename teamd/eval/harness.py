@@ -55,7 +55,7 @@ from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from teamd.errors import ConfigError, MeshError
 from teamd.eval import metrics as em
@@ -103,9 +103,10 @@ ODOMETRY_LABEL = "odometry"
 # (CActionRobotMovement2D's Gaussian model: a1 m/m, a2 m/rad, a3 rad/m, a4 rad/rad, floors
 # m and deg). MRPT's default (1 %, 1°/m) is 20 times the simulator's odometry error.
 SLAM_MOTION_MODEL = (0.005, 0.01, 0.00175, 0.01, 0.005, 0.05)
-# With odometry "budget" (1 % wheel scale per robot, gyro bias 0.05 °/s, about 0.23 °/m at the
-# Burger's 0.22 m/s), the same rule: about twice that, 2 %·d and 0.45 °/m.
-SLAM_MOTION_MODEL_BUDGET = (0.02, 0.01, 0.0079, 0.01, 0.005, 0.05)
+# With odometry "budget" (1 % wheel scale per robot, gyro bias 0.05 °/s), the same rule: about
+# twice that, 2 %·d and 1.8 °/m. The bias acts over time, standing or not: a TDMA robot takes
+# about 18 s per metre it drives (4.5 s driving, 3 windows standing), 0.9 ° of drift.
+SLAM_MOTION_MODEL_BUDGET = (0.02, 0.01, 0.0314, 0.01, 0.005, 0.05)
 
 
 class EvalSettings(BaseModel):
@@ -145,6 +146,15 @@ class EvalSettings(BaseModel):
     map_checkpoints: int = Field(25, ge=2)
     quick: bool = False
     command: str = ""  # recorded in RESULTS.md; the CLI fills it in
+
+    @model_validator(mode="after")
+    def _slam_needs_its_logs(self) -> EvalSettings:
+        if self.slam and REFERENCE_ESTIMATOR not in self.estimators:
+            raise ValueError(
+                f"the SLAM and odometry rows run on the {REFERENCE_ESTIMATOR!r} missions' logs: "
+                f"add {REFERENCE_ESTIMATOR!r} to the estimators, or turn SLAM off"
+            )
+        return self
 
     def sim_params(self) -> SimParams | None:
         """The missions' simulator parameters (None: the simulator's defaults)."""
