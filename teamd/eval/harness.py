@@ -789,7 +789,9 @@ def _team_round_times(slog: SensorLog, sigma_m: float) -> list[float]:
         starts,
         {rid: np.diag([1e-4, 1e-4, 1e-5]) for rid in slog.robot_ids},
     )
-    members = {rid: TeamMember(team, rid) for rid in slog.robot_ids}
+    # the rounds with >= 3 ranges can be far apart (a robot alone in a branch): the odometry
+    # between them is a long step, not a glitch to relatch on
+    members = {rid: TeamMember(team, rid, max_odom_step_m=math.inf) for rid in slog.robot_ids}
     rounds = sorted(
         (tk, rid, peers, r)
         for rid in slog.robot_ids
