@@ -509,6 +509,7 @@ class Agent:
         f.set_bias(self.id, b, var_b)
         odom = await self._odometry_now()
         self._team_me = TeamMember(f, self.id)
+        # the joint filter latches here; the per-robot one already has this reading or a newer
         self._team_me.predict((odom.x_m, odom.y_m, odom.theta_rad), odom.stamp_s)
 
     async def _team_settle(self, end_s: float) -> None:
@@ -525,14 +526,7 @@ class Agent:
         # half of what is left of the buffer: the hand-over must still reach the next mover
         deadline = self.clock.now() + 0.5 * max(0.0, end_s - self.clock.now())
         while True:
-            try:
-                odom = await self.clock.wait_for(
-                    self.devices.base.read_odometry(timeout_s=None), period
-                )
-            except (DeviceError, TimeoutError) as exc:
-                self.counters.device_errors += 1
-                log.debug("robot %d settle: %s", self.id, exc)
-                odom = None
+            odom = await self._read_odometry_within(period, "settle")
             if odom is not None:
                 self._apply_odometry(odom)
                 still = abs(odom.v_mps) < _REST_MPS and abs(odom.w_radps) < _REST_RADPS
@@ -598,10 +592,23 @@ class Agent:
             self._apply_odometry(odom)
             await self.clock.sleep(period)
 
+    async def _read_odometry_within(self, timeout_s: float, what: str) -> Odometry | None:
+        """One odometry reading within ``timeout_s`` of team time; None (a device error,
+        counted) if the base does not give one."""
+        try:
+            return await self.clock.wait_for(
+                self.devices.base.read_odometry(timeout_s=None), timeout_s
+            )
+        except (DeviceError, TimeoutError) as exc:
+            self.counters.device_errors += 1
+            log.debug("robot %d odometry for %s: %s", self.id, what, exc)
+            return None
+
     def _apply_odometry(self, odom: Odometry) -> None:
-        """One odometry reading into every estimator this robot runs, and its histories. All
-        readers go through here, so the per-robot filter and the joint one stay at the same
-        reading (a reset of one to the other's pose is then consistent)."""
+        """One odometry reading into every estimator this robot runs, and its histories. The
+        odometry task, the ranging rounds and the settle all go through here, so during a
+        window the per-robot filter and the joint one stay at the same reading (a reset of one
+        to the other's pose is then consistent)."""
         q = (odom.x_m, odom.y_m, odom.theta_rad)
         self._odo_history.append(odom.stamp_s, q)
         est = self.localizer.predict(q, odom.stamp_s)
@@ -1031,13 +1038,8 @@ class Agent:
         round, and a moving round fused there corrects the state for motion the next
         prediction then adds again.
         """
-        try:
-            odom = await self.clock.wait_for(
-                self.devices.base.read_odometry(timeout_s=None), 1.0 / self.config.odom_rate_hz
-            )
-        except (DeviceError, TimeoutError) as exc:
-            self.counters.device_errors += 1
-            log.debug("robot %d odometry for a round: %s", self.id, exc)
+        odom = await self._read_odometry_within(1.0 / self.config.odom_rate_hz, "a round")
+        if odom is None:
             return None
         self._apply_odometry(odom)
         # where the state is: a reading older than the odometry task's latest is skipped
