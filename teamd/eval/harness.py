@@ -277,6 +277,34 @@ def _loc_summary(
     return em.error_stats(all_e), stats, (tb.tolist(), eb.tolist())
 
 
+def _run_result(
+    run: Run,
+    label: str,
+    lidar_hz: float,
+    loc: tuple[em.ErrorStats, dict[int, em.ErrorStats], tuple[list[float], list[float]]],
+    grid: OccupancyGrid,
+    map_curve: list[em.MapSample],
+    truths: Truths,
+    extra: dict[str, Any],
+) -> MethodResult:
+    """One method's row on ``run``'s logs: its localisation summary (``_loc_summary``) and
+    its final map, scored against ``truths``."""
+    stats, per_robot, curve = loc
+    return MethodResult(
+        label=label,
+        world=run.world,
+        mode=run.mode,
+        lidar_hz=lidar_hz,
+        loc=stats,
+        loc_per_robot=per_robot,
+        loc_curve=curve,
+        map_final=_map_final_dict(grid, truths),
+        map_curve=map_curve,
+        map_grid=grid,
+        extra=extra,
+    )
+
+
 def _checkpoints(duration_s: float, n: int) -> FloatArray:
     return np.linspace(duration_s / n, duration_s, n)
 
@@ -450,18 +478,15 @@ def team_results(
     counters = {rid: a.get("counters", {}) for rid, a in agents.items() if isinstance(a, dict)}
     crlb = _crlb(world, traj)
     label = f"TEAM-{run.estimator}"
-    top = MethodResult(
-        label=label,
-        world=run.world,
-        mode=run.mode,
-        lidar_hz=run.lidar_hz,
-        loc=loc,
-        loc_per_robot=per_robot,
-        loc_curve=curve,
-        map_final=_map_final_dict(merged, truths),
-        map_curve=curve_map,
-        map_grid=merged,
-        extra={
+    top = _run_result(
+        run,
+        label,
+        run.lidar_hz,
+        (loc, per_robot, curve),
+        merged,
+        curve_map,
+        truths,
+        {
             "estimator": run.estimator,
             "crlb": crlb,
             "agent_counters": counters,
@@ -485,18 +510,15 @@ def team_results(
         grid = lo_replay.merged()
         n_scans = sum(r.n_scans for r in lo.robots.values())
         out.append(
-            MethodResult(
-                label=label,
-                world=run.world,
-                mode=run.mode,
-                lidar_hz=hz,
-                loc=loc,
-                loc_per_robot=per_robot,
-                loc_curve=curve,
-                map_final=_map_final_dict(grid, truths),
-                map_curve=lo_curve,
-                map_grid=grid,
-                extra={
+            _run_result(
+                run,
+                label,
+                hz,
+                (loc, per_robot, curve),
+                grid,
+                lo_curve,
+                truths,
+                {
                     "estimator": run.estimator,
                     "crlb": crlb,
                     "derived_from": run.key,
@@ -546,18 +568,15 @@ def odometry_results(
             map_curve, own = _replay(truths.seen, log_, p, cps, agent_rule=True)
         grid = own.merged()
         out.append(
-            MethodResult(
-                label=ODOMETRY_LABEL,
-                world=run.world,
-                mode=run.mode,
-                lidar_hz=hz,
-                loc=loc,
-                loc_per_robot=per_robot,
-                loc_curve=curve,
-                map_final=_map_final_dict(grid, truths),
-                map_curve=map_curve,
-                map_grid=grid,
-                extra={"derived_from": run.key},
+            _run_result(
+                run,
+                ODOMETRY_LABEL,
+                hz,
+                (loc, per_robot, curve),
+                grid,
+                map_curve,
+                truths,
+                {"derived_from": run.key},
             )
         )
     return out
@@ -695,18 +714,15 @@ def slam_result(
         "per_input_scan_ms_mean": float(steps.mean()),
         "wall_s": float(sum(r.wall_s for r in results.values())),
     }
-    return MethodResult(
-        label=f"RBPF-{particles}",
-        world=run.world,
-        mode=run.mode,
-        lidar_hz=run.lidar_hz,
-        loc=loc,
-        loc_per_robot=per_robot,
-        loc_curve=curve,
-        map_final=_map_final_dict(merged, truths),
-        map_curve=curve_map,
-        map_grid=merged,
-        extra={"particles": particles, "timing": timing},
+    return _run_result(
+        run,
+        f"RBPF-{particles}",
+        run.lidar_hz,
+        (loc, per_robot, curve),
+        merged,
+        curve_map,
+        truths,
+        {"particles": particles, "timing": timing},
     )
 
 
