@@ -1691,10 +1691,9 @@ class OdometryLatch:
 
     :meth:`step` gives (dx_m, dy_m, dtheta_rad, dt_s) since the previous pose, in the previous
     pose's frame; None for the first pose (it latches), one older than the last (skipped,
-    counted in ``counters["odom_stale"]``),
-    a non-finite one (counted in ``counters["odom_rejected"]``) or a jump beyond
-    ``max_step_m`` (a wheel-odometry reset or glitch: counted in ``counters["odom_jumps"]``
-    and relatched)."""
+    counted in ``counters["odom_stale"]``), a non-finite one (counted in
+    ``counters["odom_rejected"]``) or a jump beyond ``max_step_m`` (a wheel-odometry reset or
+    glitch: counted in ``counters["odom_jumps"]`` and relatched)."""
 
     def __init__(self, max_step_m: float) -> None:
         self.max_step_m = max_step_m
