@@ -46,6 +46,7 @@ from teamd.localize import (
     wrap_angle,
 )
 from teamd.mesh import Mesh, Overflow, Query
+from teamd.replica import ReplicaRound, TeamReplica
 from teamd.scanaid import ScanAligner, without_along_track
 from teamd.tdma_clock import Clock, ScheduleLimits, Slot, TdmaSchedule, TdmaTimer
 from teamd.teamfilter import TeamFilter, TeamMember
@@ -55,6 +56,7 @@ from teamd.wire import (
     DropCounter,
     Keys,
     Message,
+    OdomMsg,
     PoseMsg,
     RangeObs,
     RangesMsg,
@@ -147,6 +149,16 @@ class NeighbourTable:
     def get(self, robot_id: int) -> Neighbour | None:
         return self._by_id.get(robot_id)
 
+    def latest_pose(self, robot_id: int, mirrored: bool) -> tuple[float, float, float] | None:
+        """The newest reported (x, y, θ) of ``robot_id`` in a frame of the given handedness."""
+        nb, track = self._by_id.get(robot_id), self._tracks.get(robot_id)
+        if nb is None or track is None:
+            return None
+        p = track.at(nb.stamp_s, 0.0)
+        if p is None:
+            return None
+        return (-p[0], p[1], wrap_angle(math.pi - p[2])) if nb.mirrored != mirrored else p
+
     def anchors(
         self,
         now_s: float,
@@ -185,6 +197,9 @@ class _Obs:
     stamp_s: float
 
 
+# odometry readings per OdomMsg: 5 Hz at the base's 20 Hz; a round waits up to this long for
+# the others' odometry to reach it
+_ODOM_BATCH = 4
 _HANDOVER_REAL_S = 0.1  # the least real time a mover waits for its predecessor's joint state
 # below these the base counts as at rest: well under a Burger's slowest drive, ~10 encoder
 # ticks per 50 ms poll (a holding servo jitters one or two), far over the gyro's noise
@@ -254,7 +269,12 @@ class Agent:
             cov0 = None
         # estimator "team": the joint filter travels from mover to mover (teamd.teamfilter);
         # the robot's own EKF still gives its live pose while it drives
-        self.uses_team = config.estimator == "team"
+        self.uses_team = config.estimator == "team" and config.mode == "tdma"
+        # estimator "team" in concurrent mode: every robot runs a replica of the whole team's
+        # filter on everyone's raw odometry and ranges (teamd.replica)
+        self.uses_replica = config.estimator == "team" and config.mode == "concurrent"
+        self.replica: TeamReplica | None = None  # set in __init__'s end, with the localizer
+        self._odom_out: list[tuple[float, tuple[float, float, float]]] = []
         self.team: TeamFilter | None = None
         self._team_t = -math.inf  # team time of the joint state held
         self._team_me: TeamMember | None = None  # set during this robot's own window
@@ -266,11 +286,15 @@ class Agent:
         self._aid_next_s = -math.inf
         self.localizer = Localizer(
             pose0,
-            estimator="ekf" if self.uses_team else config.estimator,
+            estimator="ekf" if config.estimator == "team" else config.estimator,
             stamp_s=clock.now(),
             initial_cov=cov0,
             odom_noise=OdomNoise() if config.odom_heading == "imu" else OdomNoise.wheels(),
         )
+        if self.uses_replica:
+            self.replica = TeamReplica(
+                self.localizer.odom_noise, max_odom_step_m=self.localizer.max_odom_step_m
+            )
         self.ready = self.heading_known
         self.mirrored = False
         self.bias: RangeBias | None = None
@@ -339,6 +363,7 @@ class Agent:
             "counters": dict(self.counters.__dict__),
             "drops": self.drops.as_dict(),
             "team_filter": {} if self.team is None else dict(self.team.counters),
+            "replica": {} if self.replica is None else dict(self.replica.counters),
         }
 
     # -- the daemon ---------------------------------------------------------------------------
@@ -351,6 +376,9 @@ class Agent:
                 tg.create_task(self._ranges_receive(), name=f"r{self.id}-ranges-receive")
                 if self.uses_team:
                     tg.create_task(self._team_receive(), name=f"r{self.id}-team-receive")
+                if self.uses_replica:
+                    tg.create_task(self._replica_receive(), name=f"r{self.id}-replica-receive")
+                    tg.create_task(self._replica_run(), name=f"r{self.id}-replica")
                 tg.create_task(self._membership(), name=f"r{self.id}-membership")
                 tg.create_task(self._odometry(), name=f"r{self.id}-odometry")
                 tg.create_task(self._tdma_window(), name=f"r{self.id}-tdma-window")
@@ -383,11 +411,90 @@ class Agent:
                 self.neighbours.update(msg, self.clock.now())
 
     async def _ranges_receive(self) -> None:
-        """The team's initialisation ranges (window 0), for the pairwise-range frame."""
+        """The team's initialisation ranges (window 0), for the pairwise-range frame; later
+        rounds feed the concurrent-mode replica."""
         async for msg in self._valid_messages(self.keys.all_ranges(), Overflow.DROP_OLDEST):
-            if isinstance(msg, RangesMsg) and msg.window == 0 and msg.robot != self.id:
+            if not isinstance(msg, RangesMsg) or msg.robot == self.id:
+                continue
+            if msg.window == 0:
                 for o in msg.anchors:
                     self._matrix.add(msg.robot, o.peer, o.mean_m)
+            elif self.replica is not None:
+                self.replica.add_round(self._replica_round(msg))
+
+    # -- the concurrent-mode replica (estimator "team", mode "concurrent") ----------------------
+    def _replica_round(self, msg: RangesMsg) -> ReplicaRound:
+        """A robot's published round as the replica's input: each range's sigma from its burst
+        (:func:`teamd.localize.burst_sigma`) times ``team_moving_sigma_factor`` (everyone
+        drives), its instant the sampling midpoint (the round's for a sender without one)."""
+        a = msg.anchors
+        return ReplicaRound(
+            robot=msg.robot,
+            t_s=msg.t,
+            peers=tuple(o.peer for o in a),
+            ranges_m=tuple(o.mean_m for o in a),
+            sigmas_m=tuple(
+                burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m)
+                * self.config.team_moving_sigma_factor
+                for o in a
+            ),
+            t_mid_s=tuple(msg.t if o.t_mid is None else o.t_mid for o in a),
+        )
+
+    async def _replica_receive(self) -> None:
+        async for msg in self._valid_messages(self.keys.all_odom(), Overflow.DROP_OLDEST):
+            if isinstance(msg, OdomMsg) and msg.robot != self.id and self.replica is not None:
+                rep = self.replica
+                for t, q in zip(msg.stamps, msg.poses, strict=True):
+                    rep.add_odometry(msg.robot, t, q)
+                if self.ready and msg.robot not in rep:
+                    self._replica_join(msg.robot)
+                self._replica_step()
+
+    def _replica_join(self, rid: int) -> bool:
+        """Robot ``rid`` joins the replica where its latest report put it."""
+        assert self.replica is not None
+        nb = self.neighbours.get(rid)
+        q = self.neighbours.latest_pose(rid, self.mirrored)
+        if nb is None or q is None or rid not in self.alive:
+            return False
+        nb = nb.in_frame(self.mirrored)
+        c = nb.cov_xy
+        cov = np.array([[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]])
+        if self.replica.add_robot(rid, q, cov, nb.stamp_s):
+            self.counters.team_rebuilds += 1
+            return True
+        return False
+
+    async def _replica_run(self) -> None:
+        """Put the team into the replica once it is initialised; then fuse what is complete,
+        here for rounds held up by a silent robot (new odometry triggers the rest)."""
+        rep = self.replica
+        assert rep is not None
+        while not self.ready:
+            await self.clock.sleep(1.0 / self.config.pose_rate_hz)
+        p = self.pose
+        rep.add_robot(self.id, (p.x_m, p.y_m, p.theta_rad), p.covariance, p.stamp_s)
+        for rid in sorted(self.alive - {self.id}):
+            self._replica_join(rid)
+        while True:
+            await self.clock.sleep(rep.max_wait_s / 2)
+            self._replica_step()
+
+    def _replica_step(self) -> None:
+        """Fuse what is complete; the live pose then follows the replica, moved on to the
+        latest odometry."""
+        rep = self.replica
+        if rep is None or not rep.advance(self.clock.now()) or self.id not in rep:
+            return
+        stamp = self.localizer.pose.stamp_s  # the latest odometry both took
+        odom = self._odo_history.at(stamp, 1.0)
+        if odom is None:
+            return
+        p = rep.pose_now(self.id, odom, stamp)
+        self.localizer.reset((p.x_m, p.y_m, p.theta_rad), p.covariance, stamp, "fix")
+        self.history.append(stamp, (p.x_m, p.y_m, p.theta_rad))
+        self.counters.team_rounds = rep.counters["rounds"]
 
     # -- the joint team filter (estimator "team") -------------------------------------------------
     async def _team_receive(self) -> None:
@@ -611,10 +718,21 @@ class Agent:
         to the other's pose is then consistent)."""
         q = (odom.x_m, odom.y_m, odom.theta_rad)
         self._odo_history.append(odom.stamp_s, q)
+        if self.replica is not None and self.replica.add_odometry(self.id, odom.stamp_s, q):
+            self._odom_out.append((odom.stamp_s, q))
+            if len(self._odom_out) >= _ODOM_BATCH:
+                self._flush_odometry()
         est = self.localizer.predict(q, odom.stamp_s)
         if self._team_me is not None:
             self._team_me.predict(q, odom.stamp_s)
         self.history.append(est.stamp_s, (est.x_m, est.y_m, est.theta_rad))
+
+    def _flush_odometry(self) -> None:
+        out, self._odom_out = self._odom_out, []
+        msg = OdomMsg(
+            robot=self.id, stamps=tuple(t for t, _ in out), poses=tuple(q for _, q in out)
+        )
+        self.mesh.put(self.keys.odom(self.id), encode(msg))
 
     # -- initialisation (paper §III-A) --------------------------------------------------------
     async def _own_init_window(self, need_s: float) -> float:
@@ -1053,7 +1171,26 @@ class Agent:
         sigmas_m = np.array(
             [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs], dtype=np.float64
         )
-        if self._team_me is not None and (self.config.team_moving_rounds or not self.moving):
+        if self.replica is not None and self.id in self.replica:
+            # the round goes to this robot's replica like everyone's (the RangesMsg below);
+            # the live pose follows the replica once the others' odometry has reached it.
+            # Everyone drives: every round is a moving round, and counts as one in TDMA does
+            # (every replica scales every robot's rounds alike: _replica_round)
+            sigmas_m = sigmas_m * self.config.team_moving_sigma_factor
+            self.replica.add_round(
+                ReplicaRound(
+                    robot=self.id,
+                    t_s=stamp,
+                    peers=tuple(o.nb.robot_id for o in obs),
+                    ranges_m=tuple(float(v) for v in ranges_m),
+                    sigmas_m=tuple(float(v) for v in sigmas_m),
+                    t_mid_s=tuple(o.t_mid_s for o in obs),
+                )
+            )
+            self._replica_step()
+            p = self.localizer.pose
+            est = replace(p, source="fix" if len(obs) >= 3 else "odometry", n_anchors=len(obs))
+        elif self._team_me is not None and (self.config.team_moving_rounds or not self.moving):
             # this robot's window: the round goes into the joint filter, which weighs each
             # anchor by what the team knows of it; the live pose follows the joint estimate
             offsets = np.array([self._instant_offset(o, stamp) for o in obs], dtype=np.float64)
@@ -1096,7 +1233,9 @@ class Agent:
             t=stamp,
             window=self._window,
             anchors=tuple(
-                RangeObs(peer=o.nb.robot_id, mean_m=o.mean_m, spread_m=o.spread_m, n=o.n)
+                RangeObs(
+                    peer=o.nb.robot_id, mean_m=o.mean_m, spread_m=o.spread_m, n=o.n, t_mid=o.t_mid_s
+                )
                 for o in obs
             ),
             x=est.x_m,

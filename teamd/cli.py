@@ -59,7 +59,7 @@ def sim(
     ),
     mode: Annotated[str, typer.Option(help="tdma or concurrent")] = "tdma",
     estimator: Annotated[
-        str, typer.Option(help="auto (team in TDMA, ekf concurrent), paper, fix, ekf or team")
+        str, typer.Option(help="auto (= team, the joint filter), paper, fix, ekf or team")
     ] = "auto",
     lidar_hz: Annotated[float, typer.Option(help="LiDAR rate in Hz (paper: 5, throttled 0.1)")] = (
         5.0

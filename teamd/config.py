@@ -74,8 +74,10 @@ class AgentConfig(_Strict):
     mode: Literal["tdma", "concurrent"] = "tdma"
     window_s: Annotated[float, Field(gt=0)] = 5.0
     buffer_s: Annotated[float, Field(ge=0)] = 0.3
-    # "team": the joint filter handed from mover to mover (teamd.teamfilter; TDMA only);
-    # "auto" (the default) is "team" in TDMA and "ekf", the per-robot filter, in concurrent mode
+    # "team": the joint filter over the whole team: in TDMA handed from mover to mover
+    # (teamd.teamfilter), in concurrent mode replicated on every robot from everyone's raw
+    # odometry and ranges (teamd.replica). "auto" (the default) is "team"; "ekf" is the
+    # per-robot filter, "paper" the paper's centroid trilateration, "fix" a fix per round
     estimator: Literal["auto", "paper", "fix", "ekf", "team"] = "auto"
     # estimator "team": every round of the mover's window goes into the joint filter, moving
     # or not; > 0 stops the drive this long before the window's buffer so the window also ends
@@ -136,7 +138,7 @@ class AgentConfig(_Strict):
     def _resolve_auto(cls, data: object) -> object:
         # resolved here, so every reader of the config sees the estimator that runs
         if isinstance(data, dict) and data.get("estimator", "auto") == "auto":
-            data = {**data, "estimator": "team" if data.get("mode", "tdma") == "tdma" else "ekf"}
+            data = {**data, "estimator": "team"}
         return data
 
     @model_validator(mode="after")
@@ -159,14 +161,11 @@ class AgentConfig(_Strict):
 
     @model_validator(mode="after")
     def _team_needs_turns(self) -> AgentConfig:
-        if self.estimator == "team" and self.mode != "tdma":
-            raise ValueError(
-                "estimator 'team' needs mode 'tdma': the joint filter is handed from mover to"
-                " mover, and in concurrent mode everyone moves at once"
-            )
         drive_s = self.window_s - self.buffer_s
-        if self.estimator == "team" and (
-            self.team_stop_round_s + self.team_handover_wait_s >= drive_s
+        if (
+            self.estimator == "team"
+            and self.mode == "tdma"
+            and (self.team_stop_round_s + self.team_handover_wait_s >= drive_s)
         ):
             raise ValueError(
                 f"team_stop_round_s {self.team_stop_round_s} + team_handover_wait_s"

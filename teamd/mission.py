@@ -55,7 +55,7 @@ class MissionSettings(BaseModel):
     duration_s: float | None = None
     speedup: float = Field(20.0, gt=0)
     mode: Literal["tdma", "concurrent"] = "tdma"
-    # "auto": "team" in TDMA, "ekf" in concurrent mode (teamd.config.AgentConfig)
+    # "auto": "team", the joint filter in either mode (teamd.config.AgentConfig)
     estimator: Literal["auto", "paper", "fix", "ekf", "team"] = "auto"
     lidar_rate_hz: float = Field(5.0, gt=0)
     # estimator "team": scans matched to the own map at most this often (AgentConfig); 0 = off

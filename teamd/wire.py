@@ -11,6 +11,8 @@ zeros)::
     team/<team>/robot/<id>/ranges        RangesMsg, one per TDMA window (pose-graph input)
     team/<team>/robot/<id>/teamstate     TeamStateMsg, the joint team filter after the sender's
                                          window (estimator "team"), for the next mover
+    team/<team>/robot/<id>/odom          OdomMsg, raw wheel odometry in batches (estimator
+                                         "team" in concurrent mode: every robot's replica)
     team/<team>/robot/<id>/status        StatusMsg, health and counters
     team/<team>/robot/<id>/alive         liveliness token (no payload): the robot is in the team
     team/<team>/robot/<id>/map/**        queryable; the query payload is a TileRequest and the
@@ -66,6 +68,8 @@ MAX_TEAM_STATE_ROBOTS: Final = 32
 """Largest team in a TeamStateMsg: 160 states, a 205 kB covariance (under MAX_PAYLOAD)."""
 TEAM_STATE_DIM: Final = 5
 MAX_ANCHORS: Final = 64
+MAX_ODOM_BATCH: Final = 64
+"""Most odometry readings in one OdomMsg (3 s at the TurtleBot3's 20 Hz)."""
 MAX_TILE_INDEX: Final = 1 << 20
 MAX_DICT_ENTRIES: Final = 64
 MAX_HAVE_ENTRIES: Final = 16384
@@ -114,6 +118,7 @@ class KeyKind(enum.StrEnum):
     ALIVE = "alive"
     MAP_QUERY = "map_query"
     TEAM_STATE = "teamstate"
+    ODOM = "odom"
 
 
 class ParsedKey(NamedTuple):
@@ -128,6 +133,7 @@ _LEAF_KINDS: Final = {
     "status": KeyKind.STATUS,
     "alive": KeyKind.ALIVE,
     "teamstate": KeyKind.TEAM_STATE,
+    "odom": KeyKind.ODOM,
 }
 
 
@@ -221,6 +227,12 @@ class Keys:
 
     def all_team_states(self) -> str:
         return f"{self.prefix}/robot/*/teamstate"
+
+    def odom(self, robot_id: int) -> str:
+        return f"{self.robot(robot_id)}/odom"
+
+    def all_odom(self) -> str:
+        return f"{self.prefix}/robot/*/odom"
 
     def all_status(self) -> str:
         return f"{self.prefix}/robot/*/status"
@@ -351,6 +363,8 @@ class RangeObs(BaseModel):
     mean_m: Annotated[float, Field(ge=0.0)]
     spread_m: Annotated[float, Field(ge=0.0)]
     n: Annotated[int, Field(ge=1)]
+    # s, team clock: the mean instant of the samples (a moving pair's range holds there)
+    t_mid: float | None = None
 
 
 class RangesMsg(_Wire):
@@ -460,7 +474,25 @@ class TeamStateMsg(_Wire):
         return self
 
 
-Message = PoseMsg | TileMsg | RangesMsg | StatusMsg | TileRequest | TeamStateMsg
+class OdomMsg(_Wire):
+    """A batch of the sender's raw wheel odometry: ``poses`` (x_m, y_m, theta_rad in its own
+    odometry frame, as the base reports them) at ``stamps`` (s, team clock, increasing). Every
+    robot's replica of the concurrent-mode team filter (``teamd.replica``) predicts the sender
+    with these."""
+
+    stamps: Annotated[tuple[float, ...], Field(min_length=1, max_length=MAX_ODOM_BATCH)]
+    poses: Annotated[tuple[Pose3, ...], Field(min_length=1, max_length=MAX_ODOM_BATCH)]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> OdomMsg:
+        if len(self.stamps) != len(self.poses):
+            raise ValueError(f"{len(self.stamps)} stamps for {len(self.poses)} poses")
+        if any(b <= a for a, b in zip(self.stamps, self.stamps[1:], strict=False)):
+            raise ValueError("stamps must increase")
+        return self
+
+
+Message = PoseMsg | TileMsg | RangesMsg | StatusMsg | TileRequest | TeamStateMsg | OdomMsg
 
 _MessageModel = (
     type[PoseMsg]
@@ -469,6 +501,7 @@ _MessageModel = (
     | type[StatusMsg]
     | type[TileRequest]
     | type[TeamStateMsg]
+    | type[OdomMsg]
 )
 _MODEL_OF_KIND: Final[dict[KeyKind, _MessageModel]] = {
     KeyKind.POSE: PoseMsg,
@@ -477,6 +510,7 @@ _MODEL_OF_KIND: Final[dict[KeyKind, _MessageModel]] = {
     KeyKind.STATUS: StatusMsg,
     KeyKind.MAP_QUERY: TileRequest,
     KeyKind.TEAM_STATE: TeamStateMsg,
+    KeyKind.ODOM: OdomMsg,
 }
 
 

@@ -82,7 +82,7 @@ def test_sim_rejects_bad_mode() -> None:
         (["--odometry", "sloppy"], "odometry"),
         (["--modes", "tdma,flying"], "modes.1"),
         (["--estimators", "paper,kalman"], "estimators.1"),
-        (["--estimators", "paper,team"], "settings"),  # the SLAM rows need the ekf missions
+        (["--estimators", "paper,ekf"], "settings"),  # the SLAM rows need the team missions
     ],
 )
 def test_eval_rejects_bad_settings_before_running(

@@ -91,7 +91,7 @@ def test_config_typo_names_file_and_key(tmp_path: Path) -> None:
         ("robot_id = 1\nteam = 'a/b'\n", "team"),
         ("robot_id = 1\n[devices]\nkind = 'gazebo'\n", "devices"),
         ("robot_id = [\n", "TOML"),
-        ("robot_id = 1\nestimator = 'team'\nmode = 'concurrent'\n", "needs mode 'tdma'"),
+        ("robot_id = 1\nmode = 'together'\n", "mode"),
         ("robot_id = 1\nestimator = 'team'\nteam_stop_round_s = 4.8\n", "no time to drive"),
         ("robot_id = 1\nuwb_sigma_m = 0\n", "uwb_sigma_m"),
         ("robot_id = 1\nodom_heading = 'compass'\n", "odom_heading"),

@@ -61,7 +61,8 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
     odo = {r["lidar_hz"]: r for r in rows if r["label"] == "odometry"}
     assert sorted(odo) == [0.1, 5.0]
     assert odo[0.1]["loc"] == odo[5.0]["loc"]
-    assert odo[5.0]["derived_from"] == harness.run_key("corridor", "ekf", "tdma", 5.0)
+    ref = harness.REFERENCE_ESTIMATOR
+    assert odo[5.0]["derived_from"] == harness.run_key("corridor", ref, "tdma", 5.0)
     assert "| odometry |" in md
     assert "RMSE / odometry's" in md
     slam_rows = [r for r in rows if r["label"].startswith("RBPF-")]
@@ -111,11 +112,13 @@ def test_quick_subset_writes_complete_consistent_results(tmp_path: Path) -> None
     assert any(n.startswith("max loc error") for n in names)
     assert any("CRLB (≥3 LOS anchors)" in n for n in names)
     assert any("CRLB with anchor errors" in n for n in names)
-    # The targets compare teamd's best estimator (ekf or team, the lower RMSE).
+    # The targets compare teamd's best estimator (of those run, the lower RMSE).
     best = harness.best_teamd(rows, "corridor", "tdma", 5.0)
     assert all(best in n for n in names if n.startswith(("max loc", "map error TEAM")))
     rmse = {r["label"]: r["loc"]["rmse_m"] for r in rows if r["lidar_hz"] == 5.0}
-    assert rmse[best] == min(rmse["TEAM-ekf"], rmse["TEAM-team"])
+    ours = [rmse[f"TEAM-{e}"] for e in harness.TEAMD_ESTIMATORS if e in s.estimators]
+    assert ours
+    assert rmse[best] == min(ours)
     for r in rows:
         if r["label"].startswith("TEAM-") and r["lidar_hz"] == 5.0:
             c = r["crlb"]
@@ -133,12 +136,12 @@ def test_slam_rows_skip_with_a_reason_when_mrpt_is_absent(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(harness, "mrpt_missing", lambda: "MRPT baseline unavailable: test")
-    s = _settings(tmp_path / "eval", duration_s=30.0, estimators=("ekf",), lidar_rates_hz=(5.0,))
+    s = _settings(tmp_path / "eval", duration_s=30.0, estimators=("team",), lidar_rates_hz=(5.0,))
     md = run(s).read_text()
     results = json.loads((s.out_dir / "results.json").read_text())
     assert results["skipped"] == ["MRPT baseline unavailable: test"]
     assert "> **Skipped:** MRPT baseline unavailable: test" in md
-    assert [r["label"] for r in results["methods"]] == ["TEAM-ekf", "odometry"]
+    assert [r["label"] for r in results["methods"]] == ["TEAM-team", "odometry"]
     assert results["slam_diagnosis"] == []
     # Without a baseline the comparisons are open, not passed.
     loc = next(t for t in results["targets"] if t["target"].startswith("max loc error"))
@@ -200,7 +203,7 @@ def test_targets_take_teamds_best_estimator_per_world_and_mode() -> None:
     rows = [row("TEAM-ekf", 1.0, 2.0), row("TEAM-team", 0.2, 3.0), row("RBPF-50", 0.5, 4.0)]
     assert harness.best_teamd(rows, "corridor", "tdma", 5.0) == "TEAM-team"  # by RMSE
     assert harness.best_teamd(rows[:1], "corridor", "tdma", 5.0) == "TEAM-ekf"
-    assert harness.best_teamd([], "corridor", "tdma", 5.0) == "TEAM-ekf"  # nothing ran
+    assert harness.best_teamd([], "corridor", "tdma", 5.0) == "TEAM-team"  # nothing ran
     results = {
         "settings": {
             "lidar_rates_hz": [5.0],

@@ -2,7 +2,7 @@
 
 :func:`run` runs, with fixed seeds, every combination of world × estimator × LiDAR rate × mode
 as a simulated mission (:func:`teamd.mission.mission`), then MRPT's ``rbpf-slam`` on the
-reference runs' sensor logs (estimator ``ekf``; every LiDAR rate for the largest particle
+reference runs' sensor logs (estimator ``team``; every LiDAR rate for the largest particle
 count, 5 Hz for the others), and writes one results directory::
 
     runs/<world>-<estimator>-<mode>-<rate>hz/   the missions' own outputs (maps, logs, metrics)
@@ -94,7 +94,7 @@ CRLB_MIN_ANCHORS = 3
 CRLB_MAX_GDOP = 10.0
 LOC_BIN_S = 10.0
 CRLB_BIN_S = 60.0
-REFERENCE_ESTIMATOR: Estimator = "ekf"
+REFERENCE_ESTIMATOR: Estimator = "team"
 # Estimators that are teamd's own (not the paper's): the targets take the best of them.
 TEAMD_ESTIMATORS: tuple[str, ...] = ("ekf", "team")
 ODOMETRY_LABEL = "odometry"
@@ -126,8 +126,9 @@ class EvalSettings(BaseModel):
     # gyro bias of 0.05 °/s (teamd.sim.leapfrog.drift_params). The TEAM agents keep their
     # hardware defaults either way; RBPF's motion model follows (SLAM_MOTION_MODEL_BUDGET).
     odometry: Literal["paper", "budget"] = "paper"
-    # ``team`` (the joint team filter) runs in TDMA only; concurrent missions skip it.
-    estimators: tuple[Estimator, ...] = ("paper", "ekf", "team")
+    # ``team``: the joint team filter (TDMA: handed over; concurrent: replicated), the default
+    # estimator; ``ekf`` (the per-robot filter) is there on request (``--estimators``)
+    estimators: tuple[Estimator, ...] = ("paper", "team")
     lidar_rates_hz: tuple[float, ...] = (5.0, 0.1)
     modes: tuple[Mode, ...] = ("tdma", "concurrent")
     slam: bool = True
@@ -1095,8 +1096,6 @@ def run(s: EvalSettings) -> Path:
         for w in s.worlds:
             for mode in s.modes:
                 for est in s.estimators:
-                    if est == "team" and mode != "tdma":
-                        continue  # the joint filter needs TDMA (one mover at a time)
                     sched.push(
                         (0.0,),
                         sched.process(mission_job, s, w, est, mode, level),
@@ -1610,9 +1609,9 @@ def write_report(
         f"{', '.join(str(p) for p in st['slam_particles'])} particles, on the "
         f"`{REFERENCE_ESTIMATOR}` runs' sensor logs, filter and map update every "
         f"{slam_st.get('localize_lin_m', '?')} m / {slam_st.get('localize_ang_deg', '?')}° of "
-        f"odometry, motion model {_motion_text(slam_st.get('motion_model'))}. `team` (the "
-        "joint team filter) runs in TDMA only. The targets take teamd's best estimator per "
-        f"world and mode ({' or '.join(f'`{e}`' for e in TEAMD_ESTIMATORS)}, the lower "
+        f"odometry, motion model {_motion_text(slam_st.get('motion_model'))}. The targets "
+        "take teamd's best estimator per world and mode "
+        f"({' or '.join(f'`{e}`' for e in TEAMD_ESTIMATORS)}, the lower "
         f"localization RMSE). {st['jobs']} jobs at a time. Total wall time "
         f"{results['wall_s']['total']:.0f} s. The machine is shared with other jobs: CPU "
         "figures are noisy.",
