@@ -1885,8 +1885,15 @@ def motion_step(
     the (5, 5) Jacobian F and process noise Q of x' = f(x) + w.
 
     (dxr, dyr, dθ) is the increment in the previous odometry frame over ``dt``. With g =
-    1/(1 + k): p += g R(θ_mid) (dx, dy); θ += g_h (dθ − b dt), where g_h = g when the heading
+    1/(1 + k): p += g R(θ + δ) (dx, dy); θ += g_h (dθ − b dt), where g_h = g when the heading
     comes from the wheels (the scale error scales their difference too) and 1 for an IMU.
+
+    (dx, dy) is the chord in the previous pose's frame, so it turns with the previous heading
+    θ, not the step's mid heading: the chord of a turning step already points half the turn
+    off the robot's axis. δ = (g_h (dθ − b dt) − dθ)/2 is what the odometry's own mid-step
+    heading got wrong (the bias, a scaled wheel turn), zero for an exact gyro. Turning the
+    chord by θ + dθ/2 instead put every step of a turning robot off its path by half its turn:
+    at 0.05 rad/s and 0.2 m/s, 4 cm in a minute at 2 Hz steps (``tests/test_replica.py``).
     """
     n = noise
     x = x5.copy()
@@ -1895,21 +1902,28 @@ def motion_step(
     wheels = n.heading == "wheels"
     gh = g if wheels else 1.0
     dtt = dth - b * dt
-    th_mid = float(x[2]) + 0.5 * gh * dtt
-    c, s_ = math.cos(th_mid), math.sin(th_mid)
+    th_chord = float(x[2]) + 0.5 * (gh * dtt - dth)
+    th_mid = float(x[2]) + 0.5 * gh * dtt  # the step's mid heading, for the noise's axes
+    c, s_ = math.cos(th_chord), math.sin(th_chord)
     tx, ty = c * dxr - s_ * dyr, s_ * dxr + c * dyr  # odometry displacement, team frame
     x[0] += g * tx
     x[1] += g * ty
     x[2] = wrap_angle(float(x[2]) + gh * dtt)
     F = np.eye(_NX)
     F[0, 2], F[1, 2] = -g * ty, g * tx
-    F[0, 4], F[1, 4] = -g * g * tx, -g * g * ty
+    # the chord's turn δ depends on the bias (and, for wheel heading, the scale) too
+    dd_b = -0.5 * gh * dt
+    dd_k = -0.5 * g * g * dtt if wheels else 0.0
+    F[0, 3], F[1, 3] = -g * ty * dd_b, g * tx * dd_b
+    F[0, 4] = -g * g * tx - g * ty * dd_k
+    F[1, 4] = -g * g * ty + g * tx * dd_k
     F[2, 3] = -gh * dt
     F[2, 4] = -g * g * dtt if wheels else 0.0
     dist = math.hypot(dxr, dyr)
     along = n.along_var_per_m * dist
     across = n.across_var_per_m * dist
-    cc, ss, cs = c * c, s_ * s_, c * s_
+    cm, sm = math.cos(th_mid), math.sin(th_mid)  # the chord's direction: along and across
+    cc, ss, cs = cm * cm, sm * sm, cm * sm
     Q = np.zeros((_NX, _NX))
     # (along, across) rotated into the team frame: R diag(along, across) Rᵀ
     Q[0, 0] = along * cc + across * ss
