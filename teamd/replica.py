@@ -322,6 +322,7 @@ class TeamReplica:
             return
         peers = [rnd.peers[j] for j in keep]
         offsets = np.empty((len(keep), 2))
+        peer_offsets = np.empty((len(keep), 2))
         me_cache: dict[float, tuple[float, float]] = {}
         for row, j in enumerate(keep):
             tm = min(rnd.t_mid_s[j], rnd.t_s)
@@ -330,6 +331,7 @@ class TeamReplica:
                 me = me_cache[tm] = self._displacement(rnd.robot, tm, rnd.t_s)
             moved = self._displacement(peers[row], tm, rnd.t_s)
             offsets[row] = anchor_at_instant((0.0, 0.0), me, moved)
+            peer_offsets[row] = moved
         assert self.filter is not None
         res = self.filter.update_ranges(
             rnd.robot,
@@ -337,6 +339,7 @@ class TeamReplica:
             np.array([rnd.ranges_m[j] for j in keep]),
             np.array([rnd.sigmas_m[j] for j in keep]),
             offsets,
+            peer_offsets_xy=peer_offsets,
         )
         self.counters["rounds"] += 1
         self.counters["ranges_used"] += res.used

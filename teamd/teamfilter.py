@@ -42,6 +42,7 @@ _ITERATIONS = 3
 # error by ~δ²/2r, under 2 mm for 5 cm at 1 m, against a 3 cm range σ
 _RELINEARISE_M = 0.05
 _XY = np.arange(2)
+_XYT = np.arange(3)
 _CHI2_999 = {1: 10.83, 2: 13.82, 3: 16.27}  # χ²(r) 99.9 % quantiles
 
 
@@ -194,15 +195,20 @@ class TeamFilter:
         sigmas_m: npt.ArrayLike,
         offsets_xy: npt.ArrayLike | None = None,
         consider_peers: bool = False,
+        peer_offsets_xy: npt.ArrayLike | None = None,
     ) -> RoundResult:
         """Fuse ranges from robot ``rid`` to robots ``peers``: r_j = ‖p_rid − p_j − o_j‖ + n_j.
 
         ``offsets_xy`` (k, 2) m: where the ranges were taken relative to now (the virtual-
         anchor shift of :func:`teamd.localize.anchor_at_instant`: Δp_self − Δp_anchor);
-        zero for a stationary round. Rows with an unknown peer, a non-finite or negative range
-        or sigma are dropped and counted; each remaining range is gated on its innovation
-        against the joint prediction (an NLOS range is long)."""
-        if not consider_peers and fastcore.AVAILABLE:
+        zero for a stationary round. Each displacement turns with its own robot's heading:
+        without ``peer_offsets_xy`` (TDMA: the anchors stand) the whole offset is the mover's;
+        with it (k, 2), the peers' own Δp_anchor, which turns with the peer's heading (in
+        concurrent mode everyone drives: booking a peer's motion to the mover's heading makes
+        the round look informative about the team's rotation). Rows with an unknown peer, a
+        non-finite or negative range or sigma are dropped and counted; each remaining range
+        is gated on its innovation against the joint prediction (an NLOS range is long)."""
+        if not consider_peers and peer_offsets_xy is None and fastcore.AVAILABLE:
             # the same round in C (numpy's per-call overhead dominates at 5N = 20 states);
             # None when it declines, and then the code below decides or raises
             slot = self._slot
@@ -239,6 +245,12 @@ class TeamFilter:
             if off.shape != (k, 2):
                 raise GeometryError(f"offsets_xy must be ({k}, 2), got {off.shape}")
             ok &= np.isfinite(off).all(1)
+        poff: FloatArray | None = None
+        if peer_offsets_xy is not None:
+            poff = np.asarray(peer_offsets_xy, np.float64)
+            if poff.shape != (k, 2):
+                raise GeometryError(f"peer_offsets_xy must be ({k}, 2), got {poff.shape}")
+            ok &= np.isfinite(poff).all(1)
         ok &= np.array([p in self._slot and p != rid for p in peers], dtype=bool)
         self.counters["rounds"] += 1
         idx = np.flatnonzero(ok)
@@ -247,8 +259,10 @@ class TeamFilter:
             return RoundResult(0, 0)
         cols = np.array([self._base(int(peers[int(j)])) for j in idx])
         r, var, off = r[idx], s[idx] ** 2, off[idx]
+        if poff is not None:
+            poff = poff[idx]
         x0 = self.x.copy()
-        nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var)
+        nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var, poff)
         # gate each range on its own innovation at the prediction
         keep = (r - d) ** 2 <= self.gate_chi2 * np.diag(S)
         gated = int(idx.size - keep.sum())
@@ -257,12 +271,14 @@ class TeamFilter:
             return RoundResult(0, gated)
         if gated:
             cols, r, var, off = cols[keep], r[keep], var[keep], off[keep]
-            nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var)
+            if poff is not None:
+                poff = poff[keep]
+            nz, Hs, d, PH, S = self._linearise(x0, i, cols, off, var, poff)
         m = r.size
         x = x0
         for it in range(_ITERATIONS):  # iterated EKF: relinearise at the updated mean
             if it:
-                nz, Hs, d, PH, S = self._linearise(x, i, cols, off, var)
+                nz, Hs, d, PH, S = self._linearise(x, i, cols, off, var, poff)
             K = np.linalg.solve(S, PH.T).T
             if consider_peers:
                 K[mask_other(i, x.size)] = 0.0
@@ -288,13 +304,23 @@ class TeamFilter:
         return RoundResult(m, gated)
 
     def _linearise(
-        self, x: FloatArray, i: int, cols: npt.NDArray[np.intp], off: FloatArray, var: FloatArray
+        self,
+        x: FloatArray,
+        i: int,
+        cols: npt.NDArray[np.intp],
+        off: FloatArray,
+        var: FloatArray,
+        poff: FloatArray | None = None,
     ) -> tuple[npt.NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The round linearised at ``x``: the state columns H touches (``nz``: the mover's and
-        the peers' x, y), H on them, the predicted ranges, P Hᵀ and the innovation covariance
-        S = H P Hᵀ + R."""
-        nz = np.concatenate(([i, i + 1, i + 2], (cols[:, None] + _XY).ravel()))
-        Hs, d = self._jacobian(x, i, cols, off)
+        """The round linearised at ``x``: the state columns H touches (``nz``: the mover's
+        x, y, θ and the peers' x, y, and θ with peer offsets), H on them, the predicted
+        ranges, P Hᵀ and the innovation covariance S = H P Hᵀ + R."""
+        if poff is None:
+            nz = np.concatenate(([i, i + 1, i + 2], (cols[:, None] + _XY).ravel()))
+            Hs, d = self._jacobian(x, i, cols, off)
+        else:
+            nz = np.concatenate(([i, i + 1, i + 2], (cols[:, None] + _XYT).ravel()))
+            Hs, d = self._jacobian_moving(x, i, cols, off, poff)
         PH = self.P[:, nz] @ Hs.T
         S = Hs @ PH[nz]
         S[np.diag_indices(cols.size)] += var
@@ -322,6 +348,32 @@ class TeamFilter:
         j = np.arange(m)
         at = (j * (3 + 2 * m) + 3 + 2 * j)[:, None] + _XY
         Hs.reshape(-1)[at.ravel()] = -U.ravel()
+        return Hs, d
+
+    def _jacobian_moving(
+        self,
+        x: FloatArray,
+        i: int,
+        cols: npt.NDArray[np.intp],
+        off: FloatArray,
+        poff: FloatArray,
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`_jacobian` with moving peers: columns (mover x, y, θ, then each peer's x,
+        y, θ), (m, 3 + 3m). The mover's part of the offset is off + poff = R(θ_i) Δ_i and the
+        peer's is poff = R(θ_j) Δ_j, so ∂r/∂θ_i = −u·(J (off + poff)) and ∂r/∂θ_j = u·(J poff):
+        a rotation of the whole team, headings included, leaves every range as it is."""
+        D = x[i : i + 2] - x[cols[:, None] + _XY] - off
+        d = np.maximum(np.hypot(D[:, 0], D[:, 1]), 1e-9)
+        U = D / d[:, None]
+        m = cols.size
+        mine = off + poff
+        Hs = np.zeros((m, 3 + 3 * m))
+        Hs[:, :2] = U
+        Hs[:, 2] = U[:, 0] * mine[:, 1] - U[:, 1] * mine[:, 0]
+        j = np.arange(m)
+        Hs[j, 3 + 3 * j] = -U[:, 0]
+        Hs[j, 4 + 3 * j] = -U[:, 1]
+        Hs[j, 5 + 3 * j] = -(U[:, 0] * poff[:, 1] - U[:, 1] * poff[:, 0])
         return Hs, d
 
     # -- pose constraints (the LiDAR aid) --------------------------------------------------------

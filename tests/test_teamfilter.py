@@ -187,6 +187,66 @@ def test_a_moving_round_tells_nothing_about_the_team_rotation(
     assert np.max(np.abs(Hs @ shift)) <= 1e-12
 
 
+@given(
+    st.floats(-5, 5), st.floats(-5, 5), st.floats(-3, 3),
+    st.lists(st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)), min_size=3, max_size=3),
+    st.lists(st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)), min_size=3, max_size=3),
+)  # fmt: skip
+def test_a_round_between_moving_robots_tells_nothing_about_the_team_rotation(
+    mx: float,
+    my: float,
+    th: float,
+    mine: list[tuple[float, float]],
+    theirs: list[tuple[float, float]],
+) -> None:
+    """Concurrent mode: both ends drove during the range, each displacement turned by its
+    own robot's heading. H on (mover x, y, θ, each peer's x, y, θ) times a rotation of the
+    whole team (headings too) or a translation is zero: a round cannot move the gauge."""
+    f = _square()
+    f.set_pose(0, (mx, my, th), np.diag([1e-4, 1e-4, 1e-6]))
+    cols = np.array([STATE * 1, STATE * 2, STATE * 3])
+    poff = np.array(theirs)
+    off = np.array(mine) - poff
+    Hs, _ = f._jacobian_moving(f.x, 0, cols, off, poff)
+    rot = np.concatenate([[-f.x[1], f.x[0], 1.0]] + [[-f.x[c + 1], f.x[c], 1.0] for c in cols])
+    shift = np.concatenate([[1.0, 0.0, 0.0]] + [[1.0, 0.0, 0.0]] * 3)
+    scale = max(1.0, float(np.max(np.abs(rot))))
+    assert np.max(np.abs(Hs @ rot)) <= 1e-9 * scale
+    assert np.max(np.abs(Hs @ shift)) <= 1e-12
+
+
+def test_each_robots_heading_turns_its_own_displacement_in_a_moving_round() -> None:
+    """The Jacobian against finite differences of the range model, where the mover's
+    displacement turns with the mover's heading and each peer's with that peer's."""
+    f = _square()
+    cols = np.array([STATE * 1, STATE * 2, STATE * 3])
+    mine0 = np.array([0.1, -0.05])
+    theirs0 = np.array([[0.0, 0.2], [0.2, 0.0], [0.15, -0.1]])
+
+    def rot(a: float, v: np.ndarray) -> np.ndarray:
+        c, s_ = math.cos(a), math.sin(a)
+        return np.array([c * v[0] - s_ * v[1], s_ * v[0] + c * v[1]])
+
+    def ranges(x: np.ndarray) -> np.ndarray:
+        out = []
+        for j, c in enumerate(cols):
+            me = rot(x[2] - f.x[2], mine0)
+            them = rot(x[c + 2] - f.x[c + 2], theirs0[j])
+            out.append(float(np.hypot(*(x[:2] - me - x[c : c + 2] + them))))
+        return np.array(out)
+
+    off = mine0[None, :] - theirs0
+    Hs, d = f._jacobian_moving(f.x, 0, cols, off, theirs0)
+    np.testing.assert_allclose(d, ranges(f.x), atol=1e-12)
+    nz = np.concatenate(([0, 1, 2], (cols[:, None] + np.arange(3)).ravel()))
+    h = 1e-6
+    for k, col in enumerate(nz):
+        dx = np.zeros_like(f.x)
+        dx[col] = h
+        num = (ranges(f.x + dx) - ranges(f.x - dx)) / (2 * h)
+        np.testing.assert_allclose(Hs[:, k], num, atol=1e-7)
+
+
 def test_with_robots_keeps_the_correlations_of_the_robots_it_had() -> None:
     f = _square(0.05)
     f.update_ranges(0, [1, 2, 3], [4.02, 3.99, 5.66], [0.03] * 3)
