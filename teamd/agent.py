@@ -363,7 +363,7 @@ class Agent:
             "counters": dict(self.counters.__dict__),
             "drops": self.drops.as_dict(),
             "team_filter": {} if self.team is None else dict(self.team.counters),
-            "replica": {} if self.replica is None else dict(self.replica.counters),
+            "replica": {} if self.replica is None else self.replica.status(),
         }
 
     # -- the daemon ---------------------------------------------------------------------------

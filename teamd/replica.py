@@ -279,10 +279,12 @@ class TeamReplica:
         return done
 
     def _predict_all(self, t_s: float) -> None:
-        """Every robot predicted by its odometry to ``t_s`` (a robot without readings up to
-        there goes as far as it has; standing robots measure their gyro bias)."""
-        f = self.filter
-        assert f is not None
+        """Every robot predicted by its odometry to ``t_s``, reading by reading (a robot
+        without readings up to there goes as far as it has). Stepping at the base's rate, not
+        once per round, lets a robot that stood still between readings measure its gyro bias
+        (a zero-velocity update): a round's interval is longer than a pseudo-buffer's stop, so
+        without it the replica never saw one, and the team's common bias, which ranges cannot
+        see, was free to wander (4 robots abreast, exact odometry: 1-17 m in 10 minutes)."""
         for rid, m in self._members.items():
             q = m.odom.at(t_s)
             if q is None:
@@ -291,17 +293,28 @@ class TeamReplica:
                 # from where it was when it joined (its first reading, if that came later)
                 t0 = min(max(m.joined_s, m.odom.stamps[0]), t_s)
                 m.latched, m.latched_s = m.odom.at(t0), t0
-            assert m.latched is not None
-            dt = t_s - m.latched_s
-            if dt <= 0.0:
+            if t_s <= m.latched_s:
                 continue
-            dx, dy, dth = odometry_increment(m.latched, q)
-            if math.hypot(dx, dy) > self.max_odom_step_m:
-                self.counters["odom_jumps"] += 1
-            else:
-                f.predict(rid, dx, dy, dth, dt)
-            m.latched, m.latched_s = q, t_s
+            ts = m.odom.stamps
+            k = bisect.bisect_right(ts, m.latched_s)
+            while k < len(ts) and ts[k] < t_s:
+                self._step(rid, m, ts[k], m.odom.poses[k])
+                k += 1
+            self._step(rid, m, t_s, q)
         self.t_s = t_s
+
+    def _step(self, rid: int, m: _Member, t_s: float, q: Pose3) -> None:
+        assert self.filter is not None
+        assert m.latched is not None
+        dt = t_s - m.latched_s
+        if dt <= 0.0:
+            return
+        dx, dy, dth = odometry_increment(m.latched, q)
+        if math.hypot(dx, dy) > self.max_odom_step_m:
+            self.counters["odom_jumps"] += 1
+        else:
+            self.filter.predict(rid, dx, dy, dth, dt)
+        m.latched, m.latched_s = q, t_s
 
     def _displacement(self, rid: int, t0_s: float, t1_s: float) -> tuple[float, float]:
         """Robot ``rid``'s motion from ``t0_s`` to ``t1_s`` by its odometry, team frame."""
@@ -346,6 +359,13 @@ class TeamReplica:
         self.counters["ranges_gated"] += res.gated
 
     # -- outputs -----------------------------------------------------------------------------
+
+    def status(self) -> dict[str, int]:
+        """The counters, with the joint filter's own (``filter_``: predictions, zupts, ...)."""
+        out = dict(self.counters)
+        if self.filter is not None:
+            out.update({f"filter_{k}": v for k, v in self.filter.counters.items()})
+        return out
 
     def _filter(self) -> TeamFilter:
         if self.filter is None:

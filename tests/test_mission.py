@@ -171,6 +171,31 @@ async def test_with_exact_sensors_the_team_filter_stays_exact(tmp_path: Path) ->
 
 
 @pytest.mark.slow
+async def test_in_concurrent_mode_every_robot_runs_the_whole_teams_filter(tmp_path: Path) -> None:
+    """Concurrent mode (everyone drives and ranges at once), estimator "auto" = "team": every
+    robot's replica (teamd.replica) fuses everyone's odometry and rounds, and they all fuse the
+    same rounds, because on loopback they all hear everything.
+
+    Measured (corridor, 120 simulated s at 10x, seed 0): RMSE MEASURED_RMSE m, max MEASURED_MAX m;
+    the per-robot EKF on the same settings: RMSE 0.227 m, max 0.48 m."""
+    settings = MissionSettings(
+        world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
+        progress=False, write_logs=False, mode="concurrent",
+    )  # fmt: skip
+    m = (await mission(settings)).metrics
+    assert m["localization"]["overall"]["rmse_m"] < 0.1, m["localization"]["overall"]
+    reps = [_dig(m, "agents", rid, "replica") for rid in ("0", "1", "2", "3")]
+    for rid, rep in zip("0123", reps, strict=True):
+        assert m["localization"][rid]["max_m"] < 0.3, (rid, m["localization"][rid])
+        assert rep["rounds"] >= 150, (rid, rep)
+        assert rep["late_rounds"] <= 0.05 * rep["rounds"], (rid, rep)
+        assert rep["bad_rounds"] == rep["unknown_robot"] == rep["bad_robots"] == 0, (rid, rep)
+        assert _dig(m, "agents", rid, "counters", "team_rounds") == rep["rounds"]
+    rounds = [r["rounds"] for r in reps]
+    assert max(rounds) - min(rounds) <= 0.02 * max(rounds), rounds
+
+
+@pytest.mark.slow
 async def test_the_lidar_aid_fuses_wall_constraints_and_is_off_by_default(tmp_path: Path) -> None:
     """lidar_aid_hz > 0: the mover's scans are matched to its own map and the cross-track and
     heading constraint goes into the joint filter. Measured not to pay here (README): in the

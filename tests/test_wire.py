@@ -25,6 +25,7 @@ from teamd.wire import (
     KeyKind,
     Keys,
     Message,
+    OdomMsg,
     ParsedKey,
     PoseMsg,
     RangeObs,
@@ -551,3 +552,70 @@ def test_bad_team_states_are_dropped_with_their_reason(
 ) -> None:
     fields = {**_team_state(), **change}
     assert reason_of(KEYS.team_state(2), msgpack.packb(fields)) is reason
+
+
+# ------------------------------------------------------------------------------ odometry
+
+
+def _odom(n: int = 4) -> dict[str, object]:
+    return {
+        "v": SCHEMA_VERSION,
+        "robot": 2,
+        "stamps": [10.0 + 0.05 * k for k in range(n)],
+        "poses": [[0.01 * k, 0.0, 0.001 * k] for k in range(n)],
+    }
+
+
+@given(
+    st.lists(
+        st.tuples(st.floats(0.001, 1.0), finite, finite, st.floats(-math.pi, math.pi)),
+        min_size=1,
+        max_size=64,
+    )
+)
+def test_odometry_batches_round_trip(readings: list[tuple[float, float, float, float]]) -> None:
+    t, stamps = 0.0, []
+    for dt, *_ in readings:
+        t += dt
+        stamps.append(t)
+    poses = tuple((x, y, th) for _, x, y, th in readings)
+    msg = OdomMsg(robot=5, stamps=tuple(stamps), poses=poses)
+    assert KEYS.odom(5) == "team/lava/robot/5/odom"
+    assert KEYS.parse(KEYS.odom(5)).kind is KeyKind.ODOM
+    assert decode(KEYS.odom(5), encode(msg), KEYS) == msg
+
+
+def test_an_odometry_batch_is_small() -> None:
+    # 4 readings (5 Hz at the base's 20 Hz): ~0.9 kB/s per robot
+    assert len(encode(OdomMsg.model_validate(_odom(4)))) < 180
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"stamps": [10.0, 10.1, 10.1, 10.2]}, DropReason.SCHEMA),  # not increasing
+        ({"stamps": [10.0, 10.1]}, DropReason.SCHEMA),  # fewer stamps than poses
+        ({"stamps": [], "poses": []}, DropReason.SCHEMA),  # empty
+        ({"poses": [[0.0, 0.0]] * 4}, DropReason.SCHEMA),  # not (x, y, theta)
+        ({"poses": [[math.nan, 0.0, 0.0]] * 4}, DropReason.NAN),
+        ({"stamps": [float(k) for k in range(65)], "poses": [[0.0] * 3] * 65}, DropReason.SCHEMA),
+        ({"robot": 3}, DropReason.KEY_MISMATCH),  # on robot 2's key
+    ],
+)
+def test_bad_odometry_batches_are_dropped_with_their_reason(
+    change: dict[str, object], reason: DropReason
+) -> None:
+    fields = {**_odom(), **change}
+    assert reason_of(KEYS.odom(2), msgpack.packb(fields)) is reason
+
+
+def test_a_range_carries_its_sampling_midpoint() -> None:
+    obs = RangeObs(peer=1, mean_m=2.0, spread_m=0.1, n=10, t_mid=12.25)
+    msg = RangesMsg(robot=0, t=12.5, window=3, anchors=(obs,), x=0.0, y=0.0, theta=0.0)
+    back = decode(KEYS.ranges(0), encode(msg), KEYS)
+    assert isinstance(back, RangesMsg)
+    assert back.anchors[0].t_mid == 12.25
+    old = {**msg.model_dump(), "anchors": [{"peer": 1, "mean_m": 2.0, "spread_m": 0.1, "n": 10}]}
+    back = decode(KEYS.ranges(0), msgpack.packb(old), KEYS)  # a sender without it
+    assert isinstance(back, RangesMsg)
+    assert back.anchors[0].t_mid is None
