@@ -466,17 +466,21 @@ class Agent:
             return True
         return False
 
-    async def _replica_run(self) -> None:
-        """Put the team into the replica once it is initialised; then fuse what is complete,
-        here for rounds held up by a silent robot (new odometry triggers the rest)."""
+    def _replica_start(self) -> None:
+        """The initialised team goes into the replica: this robot where it stands, the others
+        where their reports put them (the rest join when their odometry arrives)."""
         rep = self.replica
         assert rep is not None
-        while not self.ready:
-            await self.clock.sleep(1.0 / self.config.pose_rate_hz)
         p = self.pose
         rep.add_robot(self.id, (p.x_m, p.y_m, p.theta_rad), p.covariance, p.stamp_s)
         for rid in sorted(self.alive - {self.id}):
             self._replica_join(rid)
+
+    async def _replica_run(self) -> None:
+        """Fuse what is complete: here for rounds held up by a silent robot (new odometry
+        triggers the rest)."""
+        rep = self.replica
+        assert rep is not None
         while True:
             await self.clock.sleep(rep.max_wait_s / 2)
             self._replica_step()
@@ -968,6 +972,8 @@ class Agent:
         if not self.heading_known:
             await self._init_heading()
         self.ready = True
+        if self.uses_replica:
+            self._replica_start()  # before the first round: none may go to the per-robot EKF
         self.localizer.mark_stop()  # the first odometry edge starts at this stop
         while True:
             # The timer re-reads the schedule when membership re-forms it, so a slot handed
