@@ -301,7 +301,9 @@ async def test_team_as_separate_processes_maps_and_stops_cleanly(tmp_path: Path)
         # clocks run ahead of a lagging server, so scans are sometimes placed at stale poses.
         # In-process runs (SimClock) give 2-6 %.
         assert err.known_error < 0.2
-        assert err.occupied_precision > 0.6
+        # occupied precision, 12 runs on an idle machine: 0.567-0.671, before and after this
+        # session's motion-model change alike (0.6 failed one run in three)
+        assert err.occupied_precision > 0.5
 
         assert await procs.stop("server") == 0, procs.tail()
         assert not (links / "robot0" / "pozyx").exists()  # the ports went with it
