@@ -98,6 +98,11 @@ class Neighbour:
     mirrored: bool = False
     theta_var: float = 0.05**2
 
+    def cov3(self) -> FloatArray:
+        """The (3, 3) pose covariance: the reported position block, the heading variance."""
+        c = self.cov_xy
+        return np.array([[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, self.theta_var]])
+
     def in_frame(self, mirrored: bool) -> Neighbour:
         """This neighbour's coordinates in a frame of the given handedness."""
         if self.mirrored == mirrored:
@@ -420,17 +425,18 @@ class Agent:
                 for o in msg.anchors:
                     self._matrix.add(msg.robot, o.peer, o.mean_m)
             elif self.replica is not None:
-                self.replica.add_round(self._replica_round(msg))
+                self.replica.add_round(self._replica_round(msg.robot, msg.t, msg.anchors))
 
     # -- the concurrent-mode replica (estimator "team", mode "concurrent") ----------------------
-    def _replica_round(self, msg: RangesMsg) -> ReplicaRound:
-        """A robot's published round as the replica's input: each range's sigma from its burst
+    def _replica_round(self, robot: int, t_s: float, a: Sequence[RangeObs]) -> ReplicaRound:
+        """A robot's round, as it publishes it, as the replica's input (this robot's own and
+        everyone else's alike): each range's sigma from its burst
         (:func:`teamd.localize.burst_sigma`) times ``team_moving_sigma_factor`` (everyone
-        drives), its instant the sampling midpoint (the round's for a sender without one)."""
-        a = msg.anchors
+        drives: every round is a moving one, and counts as one in TDMA does), its instant the
+        sampling midpoint (the round's for a sender without one)."""
         return ReplicaRound(
-            robot=msg.robot,
-            t_s=msg.t,
+            robot=robot,
+            t_s=t_s,
             peers=tuple(o.peer for o in a),
             ranges_m=tuple(o.mean_m for o in a),
             sigmas_m=tuple(
@@ -438,7 +444,7 @@ class Agent:
                 * self.config.team_moving_sigma_factor
                 for o in a
             ),
-            t_mid_s=tuple(msg.t if o.t_mid is None else o.t_mid for o in a),
+            t_mid_s=tuple(t_s if o.t_mid is None else o.t_mid for o in a),
         )
 
     async def _replica_receive(self) -> None:
@@ -459,9 +465,7 @@ class Agent:
         if nb is None or q is None or rid not in self.alive:
             return False
         nb = nb.in_frame(self.mirrored)
-        c = nb.cov_xy
-        cov = np.array([[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]])
-        if self.replica.add_robot(rid, q, cov, nb.stamp_s):
+        if self.replica.add_robot(rid, q, nb.cov3(), nb.stamp_s):
             self.counters.team_rebuilds += 1
             return True
         return False
@@ -589,11 +593,8 @@ class Agent:
                     poses[rid], covs[rid] = (p.x_m, p.y_m, p.theta_rad), np.asarray(p.covariance)
                 else:
                     nb = nb.in_frame(self.mirrored)
-                    c = nb.cov_xy
                     poses[rid] = (nb.xy[0], nb.xy[1], 0.0)
-                    covs[rid] = np.array(
-                        [[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]]
-                    )
+                    covs[rid] = nb.cov3()
             f = (
                 TeamFilter(poses, covs, self.localizer.odom_noise)
                 if f is None
@@ -612,9 +613,7 @@ class Agent:
             if nb is None:
                 continue
             nb = nb.in_frame(self.mirrored)
-            c = nb.cov_xy
-            cov = np.array([[c[0], c[1], 0.0], [c[2], c[3], 0.0], [0.0, 0.0, nb.theta_var]])
-            if f.refresh(rid, (nb.xy[0], nb.xy[1], 0.0), cov, keep_heading=True):
+            if f.refresh(rid, (nb.xy[0], nb.xy[1], 0.0), nb.cov3(), keep_heading=True):
                 self.counters.team_refreshed += 1
         b, var_b, _, _ = self.localizer.systematic()
         f.set_bias(self.id, b, var_b)
@@ -1177,22 +1176,16 @@ class Agent:
         sigmas_m = np.array(
             [burst_sigma(o.spread_m, o.n, self.config.uwb_sigma_m) for o in obs], dtype=np.float64
         )
-        if self.replica is not None and self.id in self.replica:
-            # the round goes to this robot's replica like everyone's (the RangesMsg below);
-            # the live pose follows the replica once the others' odometry has reached it.
-            # Everyone drives: every round is a moving round, and counts as one in TDMA does
-            # (every replica scales every robot's rounds alike: _replica_round)
-            sigmas_m = sigmas_m * self.config.team_moving_sigma_factor
-            self.replica.add_round(
-                ReplicaRound(
-                    robot=self.id,
-                    t_s=stamp,
-                    peers=tuple(o.nb.robot_id for o in obs),
-                    ranges_m=tuple(float(v) for v in ranges_m),
-                    sigmas_m=tuple(float(v) for v in sigmas_m),
-                    t_mid_s=tuple(o.t_mid_s for o in obs),
-                )
+        anchors = tuple(
+            RangeObs(
+                peer=o.nb.robot_id, mean_m=o.mean_m, spread_m=o.spread_m, n=o.n, t_mid=o.t_mid_s
             )
+            for o in obs
+        )
+        if self.replica is not None and self.id in self.replica:
+            # the round goes to this robot's replica as everyone's does (the RangesMsg below);
+            # the live pose follows the replica once the others' odometry has reached it
+            self.replica.add_round(self._replica_round(self.id, stamp, anchors))
             self._replica_step()
             p = self.localizer.pose
             est = replace(p, source="fix" if len(obs) >= 3 else "odometry", n_anchors=len(obs))
@@ -1238,12 +1231,7 @@ class Agent:
             robot=self.id,
             t=stamp,
             window=self._window,
-            anchors=tuple(
-                RangeObs(
-                    peer=o.nb.robot_id, mean_m=o.mean_m, spread_m=o.spread_m, n=o.n, t_mid=o.t_mid_s
-                )
-                for o in obs
-            ),
+            anchors=anchors,
             x=est.x_m,
             y=est.y_m,
             theta=est.theta_rad,
