@@ -1643,6 +1643,14 @@ def odometry_increment(
     return (c * dx + s * dy, -s * dx + c * dy, _wrap(odom_to[2] - odom_from[2]))
 
 
+def interpolate_pose(
+    p0: tuple[float, float, float], p1: tuple[float, float, float], a: float
+) -> tuple[float, float, float]:
+    """The pose a fraction ``a`` of the way from ``p0`` to ``p1``, turning the short way."""
+    dth = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
+    return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
+
+
 class PoseHistory:
     """Timestamped poses, interpolated on demand: the agent's estimates for its LiDAR scans (the
     paper's sync timeout), its raw odometry for ranges taken while moving, and a neighbour's
@@ -1678,10 +1686,7 @@ class PoseHistory:
         if before is not None and after is not None:
             t0, t1 = ts[before], ts[after]
             if t_s - t0 <= tolerance_s and t1 - t_s <= tolerance_s:
-                a = (t_s - t0) / (t1 - t0)
-                p0, p1 = self._p[before], self._p[after]
-                dth = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
-                return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
+                return interpolate_pose(self._p[before], self._p[after], (t_s - t0) / (t1 - t0))
         best = min((j for j in (before, after) if j is not None), key=lambda j: abs(ts[j] - t_s))
         return self._p[best] if abs(ts[best] - t_s) <= tolerance_s else None
 
@@ -2501,6 +2506,7 @@ __all__ = [
     "gdop",
     "heading_from_motion",
     "initial_frame",
+    "interpolate_pose",
     "motion_step",
     "odom_displacement",
     "odometry_increment",

@@ -38,6 +38,7 @@ from teamd.localize import (
     OdomNoise,
     PoseEstimate,
     anchor_at_instant,
+    interpolate_pose,
     odom_displacement,
     odometry_increment,
     wrap_angle,
@@ -94,10 +95,7 @@ class _Odometry:
         if ts[i] == t_s:
             return self.poses[i]
         t0, t1 = ts[i - 1], ts[i]
-        p0, p1 = self.poses[i - 1], self.poses[i]
-        a = (t_s - t0) / (t1 - t0)
-        dth = wrap_angle(p1[2] - p0[2])
-        return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]), p0[2] + a * dth)
+        return interpolate_pose(self.poses[i - 1], self.poses[i], (t_s - t0) / (t1 - t0))
 
 
 @dataclass(slots=True)
