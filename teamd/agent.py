@@ -31,7 +31,7 @@ from teamd.config import AgentConfig
 from teamd.drive import DriveParams, drive_command
 from teamd.errors import DeviceError, GeometryError, ScheduleError, TeamdError, WireError
 from teamd.grid import GridConfig, OccupancyGrid
-from teamd.io.base import Lidar, MotorBase, Odometry, RangingRadio, Scan
+from teamd.io.base import Lidar, MotorBase, Odometry, RangeReading, RangingRadio, Scan
 from teamd.localize import (
     Localizer,
     OdomNoise,
@@ -83,6 +83,8 @@ class AgentDevices:
 
 
 _UNKNOWN_VAR_M2 = 1e6  # a position variance that says "not placed yet"
+# a peer that moved more than this while a calibration range was taken was not where it said
+_BIAS_STILL_M = 0.02
 _MAX_ANCHOR_VAR_M2 = 25.0  # neighbours less certain than 5 m are not used as anchors
 
 
@@ -218,6 +220,8 @@ class AgentCounters:
     fallbacks: int = 0
     ranges_ok: int = 0
     ranges_missing: int = 0
+    ranges_bad: int = 0  # readings a driver returned with a non-finite or negative value
+    bias_ranges_skipped: int = 0  # range-bias calibration: the peer moved (or went unheard)
     scans: int = 0
     scans_integrated: int = 0
     scans_unsynced: int = 0
@@ -268,10 +272,10 @@ class Agent:
         if pose0 is None:
             pose0 = (0.0, 0.0, 0.0)
             cov0 = np.diag([_UNKNOWN_VAR_M2, _UNKNOWN_VAR_M2, math.pi**2])
-        elif not self.heading_known:
-            cov0 = np.diag([0.05**2, 0.05**2, math.pi**2])
         else:
-            cov0 = None
+            sxy = config.initial_sigma_m
+            sth = config.initial_heading_sigma_rad if self.heading_known else math.pi
+            cov0 = np.diag([sxy**2, sxy**2, sth**2])
         # estimator "team": the joint filter travels from mover to mover (teamd.teamfilter);
         # the robot's own EKF still gives its live pose while it drives
         self.uses_team = config.estimator == "team" and config.mode == "tdma"
@@ -755,20 +759,15 @@ class Agent:
                 return end_s
             await self.clock.sleep_until(end_s)
 
-    async def _range_all(self, end_s: float) -> list[tuple[int, float, float, int]]:
+    async def _range_all(self, end_s: float) -> list[RangeReading]:
         """Average ranges to every alive robot (it stands still: it is not its turn)."""
         out = []
         for peer in sorted(self.alive - {self.id}):
             if self.clock.now() >= end_s:
                 break
-            r = await self.devices.radio.range(
-                peer, samples=self.config.ranging_samples, timeout_s=None
-            )
-            if r is None:
-                self.counters.ranges_missing += 1
-            else:
-                self.counters.ranges_ok += 1
-                out.append((peer, r.mean_m, r.spread_m, r.n_samples))
+            r = await self._read_range(peer)
+            if r is not None:
+                out.append(r)
         return out
 
     def _ranging_time_s(self, n: int) -> float:
@@ -784,15 +783,15 @@ class Agent:
         n_peers = len(self.alive) - 1
         end_s = await self._own_init_window(self._init_need_s(n_peers))
         obs = await self._range_all(end_s)
-        for peer, mean_m, _, _ in obs:
-            self._matrix.add(self.id, peer, mean_m)
+        for r in obs:
+            self._matrix.add(self.id, r.peer_id, r.mean_m)
         self.mesh.put(
             self.keys.ranges(self.id),
             encode(
                 RangesMsg(
                     robot=self.id, t=self.clock.now(), window=0, x=0.0, y=0.0, theta=0.0,
-                    anchors=tuple(RangeObs(peer=p, mean_m=m, spread_m=sd, n=k)
-                                  for p, m, sd, k in obs),
+                    anchors=tuple(RangeObs(peer=r.peer_id, mean_m=r.mean_m,
+                                           spread_m=r.spread_m, n=r.n_samples) for r in obs),
                 )
             ),
         )  # fmt: skip
@@ -814,6 +813,18 @@ class Agent:
         log.info("robot %d: team frame from %d pairs: at (%.2f, %.2f)",
                  self.id, self._matrix.measured_pairs(), x, y)  # fmt: skip
 
+    async def _wait_team_init(self) -> None:
+        """Concurrent mode: stand until the robots after this one in the initialisation turns
+        have had theirs. They range to this robot as an anchor at a known place; driving off
+        after its own turn made the last lava-tube robot calibrate against moving peers."""
+        sched = self._init_schedule.reform(sorted(self.alive | {self.id}), self.clock.now())
+        last = max(sched.members)
+        if last == self.id:
+            return
+        _, end_s = sched.next_window(last, self.clock.now())
+        if end_s - self.clock.now() <= sched.cycle_s:
+            await self.clock.sleep_until(end_s)
+
     async def _init_bias(self) -> None:
         """Known initial positions: estimate the UWB range offset from the known distances."""
         n_peers = len(self.alive) - 1
@@ -823,14 +834,20 @@ class Agent:
         me = self.pose.xy
         rb = RangeBias(mode=self.config.range_bias if self.config.range_bias != "off" else "global")
         errs, ses = [], []
-        for peer, mean_m, spread_m, n in await self._range_all(end_s):
-            nb = self.neighbours.get(peer)
-            if nb is None:
+        for r in await self._range_all(end_s):
+            # The known distance holds only to a peer that stood while the range was taken: in
+            # concurrent mode the first robots drive off while the last ones calibrate, and a
+            # peer 0.14 m on from its report made a lava-tube robot add 0.14 m to every range.
+            t0_s = 2.0 * r.mid_s - r.stamp_s
+            a0 = self.neighbours.position_at(r.peer_id, t0_s, self.mirrored)
+            a1 = self.neighbours.position_at(r.peer_id, r.stamp_s, self.mirrored)
+            if a0 is None or a1 is None or math.dist(a0, a1) > _BIAS_STILL_M:
+                self.counters.bias_ranges_skipped += 1
                 continue
-            true_m = math.hypot(me[0] - nb.xy[0], me[1] - nb.xy[1])
-            rb.add(self.id, peer, mean_m, true_m)
-            errs.append(mean_m - true_m)
-            ses.append(burst_sigma(spread_m, n, self.config.uwb_sigma_m))
+            true_m = math.dist(me, a1)
+            rb.add(self.id, r.peer_id, r.mean_m, true_m)
+            errs.append(r.mean_m - true_m)
+            ses.append(burst_sigma(r.spread_m, r.n_samples, self.config.uwb_sigma_m))
         if not errs:
             return
         rb.fit()
@@ -851,9 +868,7 @@ class Agent:
         for nb in anchors:
             if self.clock.now() >= end_s:
                 break
-            r = await self.devices.radio.range(
-                nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
-            )
+            r = await self._read_range(nb.robot_id)
             if r is not None:
                 obs.append((nb.xy, self._unbiased(nb.robot_id, r.mean_m), r.spread_m, r.n_samples))
         if len(obs) < 3:
@@ -950,6 +965,30 @@ class Agent:
                              "init")  # fmt: skip
         self.mirrored = True
 
+    async def _read_range(self, peer: int) -> RangeReading | None:
+        """One averaged range to ``peer``, counted: None when the radio gave none
+        (``ranges_missing``) or a driver returned a value no range can have
+        (``ranges_bad``: non-finite, negative, no samples), which must not reach a filter."""
+        r = await self.devices.radio.range(
+            peer, samples=self.config.ranging_samples, timeout_s=None
+        )
+        if r is None:
+            self.counters.ranges_missing += 1
+            return None
+        if not (
+            math.isfinite(r.mean_m)
+            and r.mean_m >= 0.0
+            and math.isfinite(r.spread_m)
+            and r.spread_m >= 0.0
+            and r.n_samples >= 1
+            and math.isfinite(r.mid_s)
+        ):
+            self.counters.ranges_bad += 1
+            log.debug("robot %d: a bad range reading to %d dropped: %s", self.id, peer, r)
+            return None
+        self.counters.ranges_ok += 1
+        return r
+
     def _unbiased(self, peer: int, range_m: float) -> float:
         if self.bias is None:
             return range_m
@@ -970,6 +1009,8 @@ class Agent:
             await self._init_bias()
         if not self.heading_known:
             await self._init_heading()
+        if self.config.mode == "concurrent":
+            await self._wait_team_init()
         self.ready = True
         if self.uses_replica:
             self._replica_start()  # before the first round: none may go to the per-robot EKF
@@ -1085,14 +1126,10 @@ class Agent:
                 if self.clock.now() + reserve >= end_s:
                     break
                 t0 = self.clock.now()
-                reading = await self.devices.radio.range(
-                    nb.robot_id, samples=self.config.ranging_samples, timeout_s=None
-                )
+                reading = await self._read_range(nb.robot_id)
                 self._range_s = max(0.0, self.clock.now() - t0)
                 if reading is None:
-                    self.counters.ranges_missing += 1
                     continue
-                self.counters.ranges_ok += 1
                 o = _Obs(nb, self._unbiased(nb.robot_id, reading.mean_m), reading.spread_m,
                          reading.n_samples,
                          reading.mid_s, reading.stamp_s)  # fmt: skip

@@ -72,6 +72,14 @@ def sim(
     hil: Annotated[
         int, typer.Option(help="Robots whose agents use the real drivers over emulated ptys.")
     ] = 0,
+    start_sigma: Annotated[
+        float,
+        typer.Option(min=1e-6, help="How well the robots are told their start positions (m, 1σ)."),
+    ] = 0.01,
+    start_heading_sigma: Annotated[
+        float,
+        typer.Option(min=1e-6, help="... and their start headings (rad, 1σ); 0.005 is a jig."),
+    ] = 0.005,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     verbose: Verbose = 0,
 ) -> None:
@@ -94,6 +102,8 @@ def sim(
         seed=seed,
         out_dir=out,
         hil_robots=hil,
+        start_sigma_m=start_sigma,
+        start_heading_sigma_rad=start_heading_sigma,
         progress=progress,
     )
     raise typer.Exit(_run(run_mission(settings)))

@@ -76,6 +76,10 @@ class MissionSettings(BaseModel):
     # known: start poses given (range-bias calibration); heading: positions known, headings
     # found by an L-move; unknown: the frame from pairwise ranges too (paper §III-A).
     init: Literal["known", "heading", "unknown"] = "known"
+    # The given start poses are exact (the baselines start from them too); the robots are told
+    # they are known to these sigmas, as from a start jig (AgentConfig.initial_sigma_m, ...).
+    start_sigma_m: float = Field(0.01, gt=0)
+    start_heading_sigma_rad: float = Field(0.005, gt=0)
 
 
 @dataclass
@@ -338,6 +342,8 @@ async def mission(s: MissionSettings) -> MissionResult:
                 odom_heading=params.odom_heading,
                 initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
                 initial_heading_known=s.init == "known",
+                initial_sigma_m=s.start_sigma_m,
+                initial_heading_sigma_rad=s.start_heading_sigma_rad,
                 target_heading_rad=st.target_heading_rad,
                 waypoints=st.waypoints,
                 team_members=tuple(ids),

@@ -242,7 +242,7 @@ class TeamReplica:
         ):
             self.counters["bad_rounds"] += 1
             return False
-        if rnd.t_s <= self.t_s:
+        if rnd.t_s < self.t_s:
             self.counters["late_rounds"] += 1
             return False
         if len(self._pending) >= self.max_pending:
@@ -269,7 +269,9 @@ class TeamReplica:
         done = 0
         while self._pending and self._ready(self._pending[0][0], now_s):
             _, _, rnd = heapq.heappop(self._pending)
-            if rnd.t_s <= self.t_s:  # a member's late odometry cannot reorder the queue
+            # a round at the state's own instant is not late: rounds of robots that range in
+            # step share their odometry stamp (half of them were dropped so)
+            if rnd.t_s < self.t_s:  # a member's late odometry cannot reorder the queue
                 self.counters["late_rounds"] += 1
                 continue
             self._fuse(rnd)

@@ -202,7 +202,7 @@ def test_agent_resumes_its_map_and_versions_after_a_restart(tmp_path) -> None:  
     assert agent.grid.version(k0) > g.version(k0)
 
 
-def _team_agent(robot: int = 1):  # type: ignore[no-untyped-def]
+def _team_agent(robot: int = 1, **cfg_kw: object):  # type: ignore[no-untyped-def]
     from typing import Any, cast
 
     from teamd.agent import Agent, AgentDevices
@@ -212,7 +212,7 @@ def _team_agent(robot: int = 1):  # type: ignore[no-untyped-def]
     from teamd.tdma_clock import ManualClock
 
     cfg = AgentConfig(robot_id=robot, initial_pose=(1.0, 0.6, 0.0), estimator="team",
-                      team_members=(0, 1, 2, 3))  # fmt: skip
+                      team_members=(0, 1, 2, 3), **cfg_kw)  # type: ignore[arg-type]  # fmt: skip
     sim = Simulation(load_world("corridor"), n_robots=2)
     none = cast(Any, None)  # the constructor only stores the session
     return Agent(cfg, AgentDevices(sim.radio(1), sim.lidar(1), sim.base(1)), none, ManualClock())
@@ -228,6 +228,22 @@ def _state_msg(t: float, ids: tuple[int, ...] = (0, 1, 2, 3), robot: int = 0, **
     fields = {"robot": robot, "t": t, "ids": ids_, "mean": tuple(mean),
               "cov": cov.astype("<f8").tobytes(), **kw}  # fmt: skip
     return TeamStateMsg(**fields)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("kw", "sigmas"),
+    [
+        ({}, (0.05, 0.05, 0.05)),  # the defaults: a robot set down by hand
+        ({"initial_sigma_m": 0.01, "initial_heading_sigma_rad": 0.005}, (0.01, 0.01, 0.005)),
+        # heading unknown: found by the L-move, so the start says nothing about it
+        ({"initial_sigma_m": 0.02, "initial_heading_known": False}, (0.02, 0.02, math.pi)),
+    ],
+)
+def test_the_start_pose_counts_with_the_configured_sigmas(
+    kw: dict[str, object], sigmas: tuple[float, float, float]
+) -> None:
+    agent = _team_agent(**kw)
+    assert np.allclose(agent.pose.covariance, np.diag(np.square(sigmas)), rtol=1e-12, atol=0)
 
 
 def test_agent_adopts_the_newest_team_state_and_counts_bad_ones() -> None:

@@ -95,6 +95,9 @@ def test_config_typo_names_file_and_key(tmp_path: Path) -> None:
         ("robot_id = 1\nestimator = 'team'\nteam_stop_round_s = 4.8\n", "no time to drive"),
         ("robot_id = 1\nuwb_sigma_m = 0\n", "uwb_sigma_m"),
         ("robot_id = 1\nodom_heading = 'compass'\n", "odom_heading"),
+        ("robot_id = 1\ninitial_sigma_m = 0\n", "initial_sigma_m"),
+        ("robot_id = 1\ninitial_heading_sigma_rad = nan\n", "initial_heading_sigma_rad"),
+        ("robot_id = 1\ninitial_heading_sigma_rad = 4.0\n", "initial_heading_sigma_rad"),
     ],
 )
 def test_bad_config_values(tmp_path: Path, text: str, needle: str) -> None:

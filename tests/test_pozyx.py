@@ -4,6 +4,7 @@ against the pty emulator (UWBRange at 20 Hz, settings, remote ranging, faults, h
 from __future__ import annotations
 
 import asyncio
+import math
 import struct
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ from pypozyx import DeviceRange, NetworkID, PozyxSerial, SingleRegister, UWBSett
 from pypozyx.structures.generic import Data
 
 from teamd.errors import ConfigError, DeviceDisconnected, DeviceError, DeviceTimeout
-from teamd.io.base import UwbSettings
+from teamd.io.base import RangingRadio, UwbSettings
 from teamd.io.pozyx import (
     ALL_UWB_CHANNELS,
     DEFAULT_UWB,
@@ -428,3 +429,32 @@ async def test_arguments_are_validated() -> None:
         encode_read(0x100, 1)
     with pytest.raises(ValueError, match=r"1\.\.28"):
         encode_read(0x00, 29)
+
+
+class _BrokenExchanges(RangingRadio):
+    """A driver whose exchanges come back with values no range can have."""
+
+    def __init__(self, raw: list[tuple[float, float]]) -> None:
+        super().__init__(now=lambda: 100.0)
+        self.raw = raw
+
+    @property
+    def own_id(self) -> int:
+        return 1
+
+    async def _range_samples(self, peer_id: int, samples: int) -> list[tuple[float, float]]:
+        return self.raw
+
+
+async def test_samples_no_range_can_have_are_dropped_and_counted() -> None:
+    nan, inf = math.nan, math.inf
+    radio = _BrokenExchanges(
+        [(nan, 1.0), (-0.2, 1.1), (2.0, nan), (inf, 1.2), (2.5, 1.3), (2.7, 1.5)]
+    )
+    r = await radio.range(PEER_A, samples=6)
+    assert r is not None
+    assert (r.mean_m, r.n_samples, r.mid_s) == (pytest.approx(2.6), 2, pytest.approx(1.4))
+    assert radio.counters.dropped == 4
+    radio.raw = [(nan, 1.0), (1.0, inf)]
+    assert await radio.range(PEER_A, samples=2) is None  # nothing left: no reading
+    assert radio.counters.dropped == 6

@@ -24,9 +24,19 @@ def test_los_bias_offsets_every_range() -> None:
     assert samples.std() == pytest.approx(0.10, rel=0.06)
 
 
-def test_agents_estimate_and_remove_a_range_bias(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("world", "mode"),
+    [
+        ("corridor", "tdma"),
+        # the first robots drive off while the last calibrates: its ranges to a moving peer
+        # must not count (before, robot 3 put the offset at -0.14 m against a true 0)
+        ("lavatube", "concurrent"),
+    ],
+)
+def test_agents_estimate_and_remove_a_range_bias(tmp_path: Path, world: str, mode: str) -> None:
     settings = MissionSettings(
-        world="corridor",
+        world=world,
+        mode=mode,  # type: ignore[arg-type]
         duration_s=40.0,
         speedup=10.0,
         out_dir=tmp_path,

@@ -45,17 +45,18 @@ def true_range(a: int, b: int, t: float) -> float:
     return math.hypot(pa[0] - pb[0], pa[1] - pb[1])
 
 
-def make_rounds(t_end: float, period_s: float = 0.5) -> list[ReplicaRound]:
-    """Each robot in turn ranges to the other three; each range's samples are centred 0.3 s
-    before the round's instant, so the replica must move both ends by their odometry."""
+def make_rounds(t_end: float, period_s: float = 0.5, in_step: bool = False) -> list[ReplicaRound]:
+    """Each robot in turn ranges to the other three (``in_step``: all four at each instant);
+    each range's samples are centred 0.3 s before the round's instant, so the replica must
+    move both ends by their odometry."""
     out = []
     t, k = 0.6, 0
     while t < t_end:
-        rid = k % 4
-        peers = tuple(p for p in STARTS if p != rid)
-        mids = tuple(t - 0.3 for _ in peers)
-        rng = tuple(true_range(rid, p, m) for p, m in zip(peers, mids, strict=True))
-        out.append(ReplicaRound(rid, t, peers, rng, (0.03,) * 3, mids))
+        for rid in STARTS if in_step else (k % 4,):
+            peers = tuple(p for p in STARTS if p != rid)
+            mids = tuple(t - 0.3 for _ in peers)
+            rng = tuple(true_range(rid, p, m) for p, m in zip(peers, mids, strict=True))
+            out.append(ReplicaRound(rid, t, peers, rng, (0.03,) * 3, mids))
         t += period_s
         k += 1
     return out
@@ -73,12 +74,15 @@ def odometry_stream(t_end: float) -> list[tuple[float, int, tuple[float, float, 
     return [(k / ODOM_HZ, rid, odometry(rid, k / ODOM_HZ)) for k in range(n) for rid in STARTS]
 
 
-def test_with_exact_data_every_robot_is_where_it_truly_is() -> None:
+@pytest.mark.parametrize("in_step", [False, True])
+def test_with_exact_data_every_robot_is_where_it_truly_is(in_step: bool) -> None:
     """Everyone drives (curves included) while ranging: with exact odometry and ranges taken
-    0.3 s before their round, the replica holds every robot at its true pose."""
+    0.3 s before their round, the replica holds every robot at its true pose. Robots that
+    range in step give rounds of one instant: each is fused (a tie once counted as late, and
+    robots that started together lost half their rounds so)."""
     rep = new_replica()
     t_end = 60.0  # longer than the odometry history the replica keeps: fed as it comes
-    rounds = make_rounds(t_end - 1.0)
+    rounds = make_rounds(t_end - 1.0, in_step=in_step)
     todo = list(rounds)
     for t, rid, q in odometry_stream(t_end):
         rep.add_odometry(rid, t, q)
@@ -87,7 +91,7 @@ def test_with_exact_data_every_robot_is_where_it_truly_is() -> None:
         rep.advance(t)
     rep.advance(t_end)
     assert rep.counters["rounds"] == len(rounds)
-    assert rep.counters["ranges_gated"] == 0
+    assert rep.counters["late_rounds"] == rep.counters["ranges_gated"] == 0
     for rid in STARTS:
         p = rep.pose(rid)
         tx, ty, tth = true_pose(rid, rep.t_s)

@@ -208,7 +208,7 @@ class RangingRadio(Device):
         except DeviceError as exc:
             log.debug("range to %d failed: %s", peer_id, exc)
             return None
-        good = [(r, t) for r, t in raw_m if math.isfinite(r) and r >= 0.0]
+        good = [(r, t) for r, t in raw_m if math.isfinite(r) and r >= 0.0 and math.isfinite(t)]
         self.counters.dropped += len(raw_m) - len(good)
         if not good:
             return None
