@@ -87,6 +87,8 @@ def test_simulation_rejects_unknown_robots_and_counts() -> None:
 
 # --- kinematics --------------------------------------------------------------------------------
 
+_CORRIDOR_SIM = Simulation(load_world("corridor"), n_robots=4)
+
 
 @given(
     st.floats(min_value=-0.3, max_value=0.3),
@@ -102,6 +104,56 @@ def test_arc_step_is_exact_whatever_the_step_count(v: float, w: float, n: int) -
         many = arc_step(many, np.array([v * total_s / n]), np.array([w * total_s / n]))
     assert np.allclose(one[:, :2], many[:, :2], atol=1e-9)
     assert math.isclose(math.cos(one[0, 2] - many[0, 2]), 1.0, abs_tol=1e-12)  # same heading mod 2π
+
+
+_pose_st = st.tuples(
+    st.floats(-50.0, 50.0), st.floats(-50.0, 50.0), st.floats(-math.pi, math.pi, exclude_max=True)
+)
+
+
+@given(_pose_st, st.floats(-0.01, 0.01), st.floats(-0.06, 0.06))
+def test_arc_step_of_one_robot_is_the_arrays_step(
+    pose: tuple[float, float, float], ds: float, dth: float
+) -> None:
+    """The plain-float path for a single mover gives what the array path gives for it."""
+    one = arc_step(np.array([pose]), np.array([ds]), np.array([dth]))
+    two = arc_step(np.array([pose, pose]), np.array([ds, ds]), np.array([dth, dth]))
+    assert np.allclose(one[0, :2], two[0, :2], rtol=0, atol=1e-12)
+    assert math.isclose(math.cos(one[0, 2] - two[0, 2]), 1.0, abs_tol=1e-15)
+    assert -math.pi <= one[0, 2] < math.pi
+
+
+@given(st.lists(st.tuples(st.floats(-5.0, 45.0), st.floats(-6.0, 6.0)), min_size=1, max_size=4))
+def test_the_collision_pretest_on_a_few_movers_is_the_arrays(xy: list[tuple[float, float]]) -> None:
+    """Up to four movers the wall pre-test runs on plain floats: the same answer as on arrays
+    (checked by padding the same points past the scalar limit)."""
+    fleet = _CORRIDOR_SIM.fleet
+    pts = np.array(xy, dtype=np.float64)
+    few = fleet._surely_free(pts)
+    many = fleet._surely_free(np.vstack([pts] * 5))[: len(xy)]
+    assert few.tolist() == many.tolist()
+
+
+_FIVE = Simulation(load_world("corridor", n_robots=5), n_robots=5)
+
+
+@given(
+    st.lists(st.tuples(st.floats(2.0, 6.0), st.floats(-0.8, 0.8)), min_size=4, max_size=4),
+    st.tuples(st.floats(-0.02, 0.02), st.floats(-0.02, 0.02)),
+    st.integers(0, 3),
+)
+def test_the_robot_rule_for_one_mover_is_the_arrays(
+    xy: list[tuple[float, float]], step: tuple[float, float], i: int
+) -> None:
+    """One mover (TDMA) takes the plain-float robot rule; the array rule gives the same for
+    it when a second, far-off mover rides along (robot 4, 30 m down the corridor)."""
+    fleet = _FIVE.fleet
+    fleet.pose[:4, :2] = xy
+    fleet.pose[4] = (35.0, 0.0, 0.0)
+    cand = np.array([[xy[i][0] + step[0], xy[i][1] + step[1], 0.0]])
+    alone = fleet.blocked(np.array([i]), cand)
+    with_far = fleet.blocked(np.array([i, 4]), np.vstack([cand, [[35.01, 0.0, 0.0]]]))
+    assert alone[0] == with_far[0]
 
 
 def test_quarter_circle_lands_where_geometry_says() -> None:

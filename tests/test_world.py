@@ -360,6 +360,29 @@ def test_line_of_sight_is_symmetric_and_matches_the_walk(
             assert forward == math.isinf(hit)
 
 
+@pytest.mark.parametrize("name", ["corridor", "ymaze", "lavatube"])
+def test_line_of_sight_fast_path_agrees_with_the_exact_cast(name: str) -> None:
+    """The sphere-traced fast path (World._surely_in_sight) only ever says "clear" where the
+    exact cast does, and it decides most of the UWB-length segments between free points."""
+    world = load_world(name)
+    rng = np.random.default_rng(11)
+    free = np.argwhere(~world.occupied)
+    ij = free[rng.integers(0, free.shape[0], 3000)]
+    ox, oy = world.origin_xy
+    p = np.column_stack(
+        [ox + (ij[:, 1] + rng.random(3000)) * RES, oy + (ij[:, 0] + rng.random(3000)) * RES]
+    )
+    q = p + rng.normal(0.0, 3.0, p.shape)  # robots a few metres apart
+    exact = world.line_of_sight_many(p, q)
+    fast = [world._surely_in_sight(*a, *b) for a, b in zip(p, q, strict=True)]
+    # "clear" from the fast path is always right; undecided goes to the exact cast
+    assert not any(f and not e for f, e in zip(fast, exact, strict=True))
+    assert [world.line_of_sight(tuple(a), tuple(b)) for a, b in zip(p, q, strict=True)] == list(
+        exact
+    )
+    assert sum(fast) >= 0.5 * int(exact.sum()), (sum(fast), int(exact.sum()))
+
+
 def test_line_of_sight_many_shapes_and_errors() -> None:
     world = load_world("corridor")
     assert world.line_of_sight_many(np.zeros((0, 2)), np.zeros((0, 2))).shape == (0,)

@@ -282,45 +282,6 @@ class _Route:
         return float(self.s[i] + t[i] * (self.s[i + 1] - self.s[i]))
 
 
-class _SightLines:
-    """World line of sight, answered from a distance field where the segment is far from walls.
-
-    ``safe`` is a lower bound of the distance from any point of a cell to any occupied cell,
-    so a segment stepped by it (sphere tracing) that never comes within a cell of a wall sees
-    through; otherwise the world's exact cell traversal decides. Same answers, ~50x cheaper in
-    open tubes.
-    """
-
-    def __init__(self, world: World) -> None:
-        from scipy import ndimage
-
-        occ = np.asarray(world.occupied, dtype=np.bool_)
-        self.world = world
-        self.res = float(world.resolution_m)
-        self.ox, self.oy = world.origin_xy
-        edt = np.asarray(ndimage.distance_transform_edt(~occ), dtype=np.float64) * self.res
-        self.safe: list[list[float]] = np.where(occ, -1.0, edt - self.res * math.sqrt(2.0)).tolist()
-        self.h, self.w = occ.shape
-
-    def _safe_at(self, x: float, y: float) -> float:
-        c = int((x - self.ox) / self.res)
-        r = int((y - self.oy) / self.res)
-        if not (0 <= r < self.h and 0 <= c < self.w):
-            return -1.0
-        return self.safe[r][c]
-
-    def __call__(self, px: float, py: float, qx: float, qy: float) -> bool:
-        length = math.hypot(qx - px, qy - py)
-        ux, uy = (qx - px) / max(length, 1e-12), (qy - py) / max(length, 1e-12)
-        t = 0.0
-        while t < length:
-            c = self._safe_at(px + t * ux, py + t * uy)
-            if c < self.res:
-                return self.world.line_of_sight((px, py), (qx, qy))
-            t += c
-        return self._safe_at(qx, qy) >= self.res or self.world.line_of_sight((px, py), (qx, qy))
-
-
 def _route_for(world: World) -> _Route:
     r0 = world.scenario.robots[0]
     starts = world.scenario.robots
@@ -366,7 +327,6 @@ class _Harness:
             update={"physics_dt_s": cfg.physics_dt_s, "lidar_rate_hz": 1e-6}
         )
         self.sim = Simulation(world, params, seed=cfg.seed, record=False)
-        self.sight = _SightLines(world)
         # UWB noise streams of the harness's own (the simulator's are private), one per robot
         self.uwb_rng = {
             r.robot_id: np.random.default_rng(
@@ -463,7 +423,7 @@ class _Harness:
         qx, qy, _ = self.sim.true_pose(peer)
         d = math.hypot(qx - px, qy - py)
         prm = self.sim.params
-        los = d <= prm.uwb_max_range_m and self.sight(px, py, qx, qy)
+        los = d <= prm.uwb_max_range_m and self.sim.world.line_of_sight((px, py), (qx, qy))
         out = []
         for _ in range(n):
             r = uwb_sample(d, los, prm, self.uwb_rng[rid])

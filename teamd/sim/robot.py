@@ -143,6 +143,9 @@ def draw_per_robot(
     return out
 
 
+_SCALAR_ROWS = 4  # up to this many movers, the collision pre-test runs on plain floats
+
+
 def wheel_speeds(
     v_mps: FloatArray, w_radps: FloatArray, separation_m: float, max_wheel_mps: float
 ) -> tuple[FloatArray, FloatArray]:
@@ -161,6 +164,13 @@ def arc_step(pose: FloatArray, ds_m: FloatArray, dtheta_rad: FloatArray) -> Floa
     Exact for a constant twist: the chord has length ``ds·sinc(Δθ/2)`` and heading
     ``θ + Δθ/2``. Headings are kept in [-pi, pi).
     """
+    if pose.shape[0] == 1:
+        # one robot moves at a time in TDMA: plain floats, ~8x cheaper than the array calls
+        x, y, th = (float(v) for v in pose[0])
+        h = 0.5 * float(dtheta_rad[0])
+        c = float(ds_m[0]) * (math.sin(h) / h if h != 0.0 else 1.0)
+        th_new = (th + 2.0 * h + math.pi) % (2.0 * math.pi) - math.pi
+        return np.array([[x + c * math.cos(th + h), y + c * math.sin(th + h), th_new]])
     theta = pose[:, 2]
     half = 0.5 * dtheta_rad
     chord = ds_m * np.sinc(half / math.pi)  # numpy's sinc is sin(pi x)/(pi x)
@@ -261,6 +271,23 @@ class FleetState:
     def _surely_free(self, xy: FloatArray) -> BoolArray:
         """A cheap sufficient test: True where the disc certainly touches no wall."""
         res = self._res
+        if xy.shape[0] <= _SCALAR_ROWS:
+            # a few movers (TDMA: one): plain floats beat a dozen array calls on tiny arrays
+            h, w = self._safe_m.shape
+            rad = self.params.robot_radius_m
+            ox, oy = self._ox, self._oy
+            flags = []
+            for x, y in xy[:, :2].tolist():
+                if not (math.isfinite(x) and math.isfinite(y)):
+                    flags.append(False)
+                    continue
+                c, r = math.floor((x - ox) / res), math.floor((y - oy) / res)
+                if not (0 <= c < w and 0 <= r < h):
+                    flags.append(False)
+                    continue
+                edge = min(x - ox, ox + w * res - x, y - oy, oy + h * res - y)
+                flags.append(min(float(self._safe_m[r, c]), edge) > rad)
+            return np.array(flags, dtype=np.bool_)
         c = np.floor((xy[:, 0] - self._ox) / res).astype(np.intp)
         r = np.floor((xy[:, 1] - self._oy) / res).astype(np.intp)
         h, w = self._safe_m.shape
@@ -296,7 +323,9 @@ class FleetState:
                 if old < r:
                     new = self._walls.free_space_clearance(float(cand[i, 0]), float(cand[i, 1]))
                     hit[i] = new <= old
-        if p.robots_collide and self.n > 1:
+        if p.robots_collide and self.n > 1 and movers.size == 1:
+            hit[0] |= self._bumps_one(int(movers[0]), float(cand[0, 0]), float(cand[0, 1]))
+        elif p.robots_collide and self.n > 1:
             everyone = self.pose[:, :2]
             d_old = _pairwise_sq(cur, everyone)  # (m, n), squared throughout
             d_old[np.arange(movers.size), movers] = np.inf
@@ -316,6 +345,20 @@ class FleetState:
                 clash = (d_both < lim2) & (d_both < near_old[:, movers])
                 hit[close] |= closer.any(axis=1) | clash.any(axis=1)
         return hit
+
+    def _bumps_one(self, i: int, cx: float, cy: float) -> bool:
+        """:meth:`blocked`'s robot rule for a single mover ``i`` going to (cx, cy), in plain
+        floats (TDMA's case): it may not come nearer than two radii to a standing robot
+        unless it is moving away from it."""
+        lim2 = 4.0 * self.params.robot_radius_m**2
+        ux, uy = float(self.pose[i, 0]), float(self.pose[i, 1])
+        for j, (ex, ey) in enumerate(self.pose[:, :2].tolist()):
+            if j == i:
+                continue
+            d_new = (cx - ex) ** 2 + (cy - ey) ** 2
+            if d_new < lim2 and d_new < (ux - ex) ** 2 + (uy - ey) ** 2:
+                return True
+        return False
 
     def step(self, dt_s: float) -> None:
         p = self.params

@@ -494,10 +494,40 @@ class World:
         Symmetric by construction. Endpoints inside an occupied cell or outside the map see
         nothing; ``p == q`` sees itself iff its cell is free.
         """
+        if self._surely_in_sight(float(p[0]), float(p[1]), float(q[0]), float(q[1])):
+            return True
         out = self.line_of_sight_many(
             np.array([p], dtype=np.float64), np.array([q], dtype=np.float64)
         )
         return bool(out[0])
+
+    def _surely_in_sight(self, px: float, py: float, qx: float, qy: float) -> bool:
+        """True when sphere tracing in plain floats proves p–q clear; False: undecided (the
+        exact cast decides). A UWB sample asks about one pair at a time, and the cast's numpy
+        calls per cell cost ~0.35 ms for that; here a few lookups of the cell clearance
+        (:func:`_cell_clearance_m`, a lower bound from any point of a cell to any occupied
+        cell) cover the open stretches of a tube in ~10 µs. Near a wall (clearance under a
+        cell), at the map's edge, or for a non-finite or zero-length segment it declines."""
+        length = math.hypot(qx - px, qy - py)
+        if not length > 0.0 or not math.isfinite(length):
+            return False
+        res = self.resolution_m
+        ox, oy = self.origin_xy
+        hp, wp = self._padded.shape
+        table = self._clearance_m
+        ux, uy = (qx - px) / length, (qy - py) / length
+        t = 0.0
+        while True:
+            u = (px + t * ux - ox) / res + 1.0  # padded-grid cell coordinates
+            v = (py + t * uy - oy) / res + 1.0
+            if not (0.0 <= u < wp and 0.0 <= v < hp):
+                return False
+            step = float(table[int(v), int(u)])
+            if step < res:
+                return False
+            if t + step >= length:
+                return True
+            t += step
 
     def line_of_sight_many(self, ps: npt.ArrayLike, qs: npt.ArrayLike) -> BoolArray:
         """Line of sight for m pairs at once: ``ps`` (m, 2), ``qs`` (m, 2) -> (m,) bool."""
