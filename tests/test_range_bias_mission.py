@@ -51,6 +51,8 @@ def test_agents_estimate_and_remove_a_range_bias(tmp_path: Path, world: str, mod
         # one 10-sample average per peer: the median of 3 offsets is within ~0.05 m
         assert status["range_bias_m"] == pytest.approx(BIAS_M, abs=0.06), rid
         assert status["range_bias_applied"], rid
+        # everyone stood while the others calibrated: no range had to be skipped
+        assert status["counters"]["bias_ranges_skipped"] == 0, rid
     loc = result.metrics["localization"]
     assert isinstance(loc, dict)
     # with the offset removed, the team localises as well as with unbiased radios
