@@ -176,8 +176,9 @@ async def test_in_concurrent_mode_every_robot_runs_the_whole_teams_filter(tmp_pa
     robot's replica (teamd.replica) fuses everyone's odometry and rounds, and they all fuse the
     same rounds, because on loopback they all hear everything.
 
-    Measured (corridor, 120 simulated s at 10x, seed 0): RMSE 0.040 m, max 0.109 m;
-    the per-robot EKF on the same settings: RMSE 0.871 m, max 2.25 m."""
+    Measured (corridor, 120 simulated s at 10x, seed 0): RMSE 0.024 m, max 0.073 m (0.040 /
+    0.109 m before the start heading counted with the mission's 0.005 rad and before the
+    robots waited for the team's calibration); the per-robot EKF then: 0.871 / 2.25 m."""
     settings = MissionSettings(
         world="corridor", robots=4, duration_s=120.0, speedup=10.0, out_dir=tmp_path,
         progress=False, write_logs=False, mode="concurrent",
