@@ -120,8 +120,8 @@ class AgentConfig(_Strict):
     initial_heading_known: bool = True
     # How well initial_pose is known (1 sigma): its position, and its heading when known. The
     # team's common heading is unobservable to ranges, so in concurrent mode this sigma is what
-    # holds it: at 0.05 rad the corridor team's track bent 0.5 m in 10 minutes, at 0.005 rad
-    # 0.05 m (docs/RESULTS.md). Give what the placement achieves (a jig, a surveyed mark).
+    # holds it: at 0.05 rad the simulated corridor team's track bent 0.65 m in 10 minutes, at
+    # 0.005 rad 0.18 m (README "Drift"). Give what the placement achieves (a jig, a mark).
     initial_sigma_m: Annotated[float, Field(gt=0, le=10.0)] = 0.05
     initial_heading_sigma_rad: Annotated[float, Field(gt=0, le=math.pi)] = 0.05
     init_move_m: Annotated[float, Field(gt=0.05, le=2.0)] = 0.3
