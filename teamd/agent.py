@@ -220,7 +220,6 @@ class AgentCounters:
     fallbacks: int = 0
     ranges_ok: int = 0
     ranges_missing: int = 0
-    ranges_bad: int = 0  # readings a driver returned with a non-finite or negative value
     bias_ranges_skipped: int = 0  # range-bias calibration: the peer moved (or went unheard)
     scans: int = 0
     scans_integrated: int = 0
@@ -966,25 +965,14 @@ class Agent:
         self.mirrored = True
 
     async def _read_range(self, peer: int) -> RangeReading | None:
-        """One averaged range to ``peer``, counted: None when the radio gave none
-        (``ranges_missing``) or a driver returned a value no range can have
-        (``ranges_bad``: non-finite, negative, no samples), which must not reach a filter."""
+        """One averaged range to ``peer``, counted (``ranges_ok``, ``ranges_missing``).
+        :meth:`teamd.io.base.RangingRadio.range` has already dropped and counted the samples
+        no range can have, so a reading here is finite."""
         r = await self.devices.radio.range(
             peer, samples=self.config.ranging_samples, timeout_s=None
         )
         if r is None:
             self.counters.ranges_missing += 1
-            return None
-        if not (
-            math.isfinite(r.mean_m)
-            and r.mean_m >= 0.0
-            and math.isfinite(r.spread_m)
-            and r.spread_m >= 0.0
-            and r.n_samples >= 1
-            and math.isfinite(r.mid_s)
-        ):
-            self.counters.ranges_bad += 1
-            log.debug("robot %d: a bad range reading to %d dropped: %s", self.id, peer, r)
             return None
         self.counters.ranges_ok += 1
         return r
