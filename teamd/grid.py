@@ -116,8 +116,14 @@ class GridConfig:
     1/16; ``l_free = -0.375`` (p 0.41) and ``l_occ = +0.875`` (p 0.71) are the lattice points
     nearest the customary -0.4 / +0.85; clamping at ±4 (p 0.018 / 0.982) bounds confidence so
     a cell can change after a handful of contrary scans. A cell classifies as occupied when
-    ``p > occupied_probability`` and free when ``p < free_probability`` (map_saver's 0.65 and
-    a symmetric 0.35), otherwise unknown.
+    ``p > occupied_probability`` (map_saver's 0.65) and free when ``p < free_probability``
+    (0.41), otherwise unknown.
+
+    0.41 lets one free observation (p 0.407) classify a cell free, as one hit (p 0.71)
+    classifies it occupied. Below 0.407 a cell needs two, and a 0.1 Hz LiDAR sees most cells
+    only once: with the symmetric 0.35 the throttled maps kept seen cells unknown (README,
+    "Occupancy grid"). Only the classification changes; the log-odds, and with them the walls
+    and the LiDAR aid's field, are the same.
     """
 
     resolution_m: float = 0.05
@@ -128,7 +134,7 @@ class GridConfig:
     l_max: float = 4.0
     log_odds_step: float = 0.0625
     occupied_probability: float = 0.65
-    free_probability: float = 0.35
+    free_probability: float = 0.41
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.resolution_m) and self.resolution_m > 0):

@@ -650,7 +650,7 @@ def test_render_png_is_a_valid_png_with_overlays(tmp_path: Path) -> None:
         return tuple(int(v) for v in image[row, col])
 
     assert pixel(1.025, 0.025) == (0, 0, 0)  # the endpoint: occupied, black
-    assert pixel(0.5, 0.025) == (205, 205, 205)  # one free observation is not yet "free"
+    assert pixel(0.5, 0.025) == (254, 254, 254)  # one free observation classifies "free"
     assert pixel(0.025, 0.525) == (255, 0, 0)  # the truth wall
     assert pixel(0.5, 0.225) == (31, 119, 180)  # the trajectory
     assert pixel(-0.075, 0.6) == (205, 205, 205)

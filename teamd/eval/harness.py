@@ -1724,7 +1724,7 @@ def write_report(
         "known-cell error = share of the map's classified cells that are wrong (independent of "
         "coverage). TEAM: the sink's merged map (throttled rows: the offline replay); RBPF: the "
         "robots' final rbpf-slam grids, probability → log-odds, summed. Both maps are "
-        "classified alike (free below p = 0.35, occupied above 0.65).",
+        "classified alike (free below p = 0.41, occupied above 0.65).",
         "",
         "Check of the offline replay (the agents' rule at the agents' poses, the basis of the "
         f"throttled rows) against the sink's map of the same {hz5:g} Hz mission:",
