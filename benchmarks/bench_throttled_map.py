@@ -67,7 +67,8 @@ def main(run_dir: Path, world: str) -> None:
     for lf, pf in VARIANTS:
         a, b = _map(truths, slog, traj, lf, pf), _map(truths, lo, traj, lf, pf)
         print(
-            f"l_free {lf:+.4f}, free below p {pf:.2f}: 5 Hz {a['absolute_pixel_error']:6.0f} cells wrong, coverage "
+            f"l_free {lf:+.4f}, free below p {pf:.2f}: 5 Hz "
+            f"{a['absolute_pixel_error']:6.0f} cells wrong, coverage "
             f"{a['coverage']:.3f}, F1 {a['occupied_f1']:.3f} | 0.1 Hz "
             f"{b['absolute_pixel_error']:6.0f}, {b['coverage']:.3f}, F1 {b['occupied_f1']:.3f}"
             f" | ratio {b['absolute_pixel_error'] / a['absolute_pixel_error']:.2f}"

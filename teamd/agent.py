@@ -245,6 +245,17 @@ class AgentCounters:
     team_rebuilds: int = 0
 
 
+def _odom_noise(config: AgentConfig) -> OdomNoise:
+    """The motion model of this robot's filters: its heading source and systematic priors."""
+    base = OdomNoise() if config.odom_heading == "imu" else OdomNoise.wheels()
+    return replace(
+        base,
+        scale_sigma=config.odom_scale_sigma,
+        gyro_bias_sigma_radps=config.gyro_bias_sigma_radps,
+        bias_walk_radps=config.gyro_bias_walk_radps,
+    )
+
+
 class Agent:
     """One robot's TEAM daemon."""
 
@@ -297,7 +308,7 @@ class Agent:
             estimator="ekf" if config.estimator == "team" else config.estimator,
             stamp_s=clock.now(),
             initial_cov=cov0,
-            odom_noise=OdomNoise() if config.odom_heading == "imu" else OdomNoise.wheels(),
+            odom_noise=_odom_noise(config),
         )
         if self.uses_replica:
             self.replica = TeamReplica(

@@ -80,6 +80,13 @@ def sim(
         float,
         typer.Option(min=1e-6, help="... and their start headings (rad, 1σ); 0.005 is a jig."),
     ] = 0.005,
+    odometry_prior: Annotated[
+        str,
+        typer.Option(
+            help="sim: the robots are told which systematic odometry errors the simulated "
+            "bases make (the paper's: none); hardware: a real Burger's priors."
+        ),
+    ] = "sim",
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     verbose: Verbose = 0,
 ) -> None:
@@ -90,6 +97,9 @@ def sim(
     if mode not in ("tdma", "concurrent"):
         raise typer.BadParameter(f"mode must be tdma or concurrent, not {mode!r}")
     m: Literal["tdma", "concurrent"] = "tdma" if mode == "tdma" else "concurrent"
+    if odometry_prior not in ("sim", "hardware"):
+        raise typer.BadParameter(f"odometry-prior must be sim or hardware, not {odometry_prior!r}")
+    prior: Literal["sim", "hardware"] = "sim" if odometry_prior == "sim" else "hardware"
     settings = MissionSettings(
         world=world,
         robots=robots,
@@ -104,6 +114,7 @@ def sim(
         hil_robots=hil,
         start_sigma_m=start_sigma,
         start_heading_sigma_rad=start_heading_sigma,
+        odometry_prior=prior,
         progress=progress,
     )
     raise typer.Exit(_run(run_mission(settings)))

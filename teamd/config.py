@@ -22,6 +22,7 @@ from pydantic import (
 )
 
 from teamd.errors import ConfigError, ScheduleError
+from teamd.localize import OdomNoise
 from teamd.mesh import MeshSettings
 
 __all__ = [
@@ -33,6 +34,8 @@ __all__ = [
     "load_agent_config",
     "load_sink_config",
 ]
+
+_ODOM = OdomNoise()  # the hardware defaults of the systematic odometry priors
 
 
 class _Strict(BaseModel):
@@ -102,6 +105,13 @@ class AgentConfig(_Strict):
     # Where the base's odometry heading comes from (teamd.localize.OdomNoise.heading): the
     # TurtleBot3 firmware's IMU yaw, or the wheels (use_imu: false).
     odom_heading: Literal["imu", "wheels"] = "imu"
+    # The base's systematic odometry errors, which the fusing filters estimate as states: the
+    # wheel-radius scale error (1 sigma, relative), the gyro's initial yaw-rate bias (1 sigma)
+    # and its random walk (rad/s/sqrt(s)). The defaults are a real Burger's. 0 says the base
+    # has none (calibrated out, or the paper's simulated odometry): the state then stays at 0.
+    odom_scale_sigma: Annotated[float, Field(ge=0, le=0.2)] = _ODOM.scale_sigma
+    gyro_bias_sigma_radps: Annotated[float, Field(ge=0, le=0.1)] = _ODOM.gyro_bias_sigma_radps
+    gyro_bias_walk_radps: Annotated[float, Field(ge=0, le=0.01)] = _ODOM.bias_walk_radps
     ranging_samples: Annotated[int, Field(ge=1, le=100)] = 10
     # The radio's per-sample range sigma (the paper's UWB model, 0.1 m): a burst's mean range
     # counts with max(spread, uwb_sigma_m)/sqrt(n) (teamd.localize.burst_sigma).

@@ -80,6 +80,34 @@ class MissionSettings(BaseModel):
     # they are known to these sigmas, as from a start jig (AgentConfig.initial_sigma_m, ...).
     start_sigma_m: float = Field(0.01, gt=0)
     start_heading_sigma_rad: float = Field(0.005, gt=0)
+    # "sim": the agents are told which systematic odometry errors the simulated bases make. A
+    # kind the simulator does not make (the paper's odometry makes neither) is held at 0
+    # instead of estimated; a kind it makes keeps the hardware prior. RBPF's motion model
+    # follows the odometry in the same way (teamd.eval.harness.EvalSettings.slam_motion).
+    # "hardware": the AgentConfig defaults, a real Burger's, whatever the simulator does.
+    odometry_prior: Literal["sim", "hardware"] = "sim"
+
+
+def odometry_priors(params: SimParams, prior: Literal["sim", "hardware"]) -> dict[str, float]:
+    """The AgentConfig systematic-odometry fields for robots on ``params``' simulated bases:
+    empty (the defaults) for ``hardware``, or for a kind of error the simulator makes."""
+    if prior == "hardware":
+        return {}
+    out: dict[str, float] = {}
+    if (
+        params.wheel_scale_error == 0
+        and params.wheel_scale_error_sigma == 0
+        and not any(params.wheel_scale_error_per_robot.values())
+    ):
+        out["odom_scale_sigma"] = 0.0
+    if (
+        params.gyro_bias_radps == 0
+        and params.gyro_bias_sigma_radps == 0
+        and not any(params.gyro_bias_per_robot.values())
+    ):
+        out["gyro_bias_sigma_radps"] = 0.0
+        out["gyro_bias_walk_radps"] = 0.0
+    return out
 
 
 @dataclass
@@ -340,6 +368,7 @@ async def mission(s: MissionSettings) -> MissionResult:
                     if (v := getattr(s, k)) is not None
                 },
                 odom_heading=params.odom_heading,
+                **odometry_priors(params, s.odometry_prior),
                 initial_pose=None if s.init == "unknown" else (st.x_m, st.y_m, st.theta_rad),
                 initial_heading_known=s.init == "known",
                 initial_sigma_m=s.start_sigma_m,

@@ -246,6 +246,30 @@ def test_the_start_pose_counts_with_the_configured_sigmas(
     assert np.allclose(agent.pose.covariance, np.diag(np.square(sigmas)), rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize(
+    ("kw", "want"),
+    [
+        ({}, (0.01, 0.003, 1e-5)),  # a real Burger's priors
+        (
+            {"odom_scale_sigma": 0.0, "gyro_bias_sigma_radps": 0.0, "gyro_bias_walk_radps": 0.0},
+            (0.0, 0.0, 0.0),
+        ),
+        ({"odom_scale_sigma": 0.002, "odom_heading": "wheels"}, (0.002, 0.003, 1e-5)),
+    ],
+)
+def test_the_systematic_odometry_priors_reach_every_filter(
+    kw: dict[str, object], want: tuple[float, float, float]
+) -> None:
+    agent = _team_agent(**kw)
+    n = agent.localizer.odom_noise
+    assert (n.scale_sigma, n.gyro_bias_sigma_radps, n.bias_walk_radps) == want
+    assert n.heading == kw.get("odom_heading", "imu")
+    # the joint filter a robot starts from the team state takes the same model
+    assert agent.adopt_team_state(_state_msg(10.0))
+    assert agent.team is not None
+    assert agent.team.noise == n
+
+
 def test_agent_adopts_the_newest_team_state_and_counts_bad_ones() -> None:
     agent = _team_agent()
     assert agent.adopt_team_state(_state_msg(10.0))

@@ -98,6 +98,9 @@ def test_config_typo_names_file_and_key(tmp_path: Path) -> None:
         ("robot_id = 1\ninitial_sigma_m = 0\n", "initial_sigma_m"),
         ("robot_id = 1\ninitial_heading_sigma_rad = nan\n", "initial_heading_sigma_rad"),
         ("robot_id = 1\ninitial_heading_sigma_rad = 4.0\n", "initial_heading_sigma_rad"),
+        ("robot_id = 1\nodom_scale_sigma = -0.01\n", "odom_scale_sigma"),
+        ("robot_id = 1\ngyro_bias_sigma_radps = nan\n", "gyro_bias_sigma_radps"),
+        ("robot_id = 1\ngyro_bias_walk_radps = 1.0\n", "gyro_bias_walk_radps"),
     ],
 )
 def test_bad_config_values(tmp_path: Path, text: str, needle: str) -> None:

@@ -32,7 +32,7 @@ from teamd.config import AgentConfig, SinkConfig
 from teamd.grid import GridConfig, OccupancyGrid
 from teamd.mapio import read_map_server
 from teamd.mesh import Mesh, loopback_settings
-from teamd.mission import MissionSettings, mission
+from teamd.mission import MissionSettings, mission, odometry_priors
 from teamd.sink import Sink
 from teamd.tdma_clock import RealClock
 from teamd.tilestore import TileStore
@@ -252,3 +252,17 @@ async def test_the_physics_gives_up_a_stall_instead_of_racing_through_it() -> No
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
+
+
+def test_the_robots_are_told_which_systematic_odometry_errors_the_simulator_makes() -> None:
+    from teamd.sim.leapfrog import drift_params
+    from teamd.sim.robot import SimParams
+
+    zero = {"odom_scale_sigma": 0.0, "gyro_bias_sigma_radps": 0.0, "gyro_bias_walk_radps": 0.0}
+    assert odometry_priors(SimParams(), "sim") == zero  # the paper's odometry: none
+    assert odometry_priors(SimParams(), "hardware") == {}
+    assert odometry_priors(drift_params(), "sim") == {}  # both kinds: the hardware priors
+    one = SimParams(wheel_scale_error_per_robot={2: 0.01})
+    assert odometry_priors(one, "sim") == {k: v for k, v in zero.items() if "gyro" in k}
+    biased = SimParams(gyro_bias_sigma_radps=1e-4)
+    assert odometry_priors(biased, "sim") == {"odom_scale_sigma": 0.0}

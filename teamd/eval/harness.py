@@ -123,8 +123,11 @@ class EvalSettings(BaseModel):
     # The simulated robots' odometry. "paper": the simulator's defaults, the paper's Table II
     # ("odometry variance 0.01 mm", near exact, no systematic error). "budget": the drift
     # issue's realistic errors, a real Burger's: 1 % wheel-radius scale error per robot and a
-    # gyro bias of 0.05 °/s (teamd.sim.leapfrog.drift_params). The TEAM agents keep their
-    # hardware defaults either way; RBPF's motion model follows (SLAM_MOTION_MODEL_BUDGET).
+    # gyro bias of 0.05 °/s (teamd.sim.leapfrog.drift_params). Both methods are set for the
+    # odometry they run on: RBPF's motion model follows it (SLAM_MOTION_MODEL_BUDGET), and the
+    # TEAM agents are told which systematic errors the bases make (MissionSettings
+    # .odometry_prior "sim": with "paper" none, so wheel scale and gyro bias are held at 0;
+    # with "budget" both, estimated from a real Burger's priors).
     odometry: Literal["paper", "budget"] = "paper"
     # ``team``: the joint team filter (TDMA: handed over; concurrent: replicated), the default
     # estimator; ``ekf`` (the per-robot filter) is there on request (``--estimators``)
