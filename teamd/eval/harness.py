@@ -767,34 +767,37 @@ def slam_diagnosis_row(
 
 
 def _range_rounds(
-    slog: SensorLog, rid: int
+    slog: SensorLog, rid: int, limit: int | None = None
 ) -> list[tuple[float, list[int], FloatArray, FloatArray]]:
     """Rounds of averaged ranges from the log: per 2 s slot and peer, the mean of the finite
     samples (an agent ranges its anchors one after another, 0.5 s each); a round is a slot
-    with ≥ 3 peers; anchors at the peers' true positions."""
+    with ≥ 3 peers; anchors at the peers' true positions. The first ``limit`` rounds only."""
     rl = slog.robots[rid]
     ok = np.isfinite(rl.range_m)
     t, peer, r = rl.range_t_s[ok], rl.range_peer[ok], rl.range_m[ok]
     slot = np.floor(t / 2.0).astype(np.int64)
-    rounds = []
+    found: list[tuple[float, list[int], list[float]]] = []
     for k in np.unique(slot):
+        if limit is not None and len(found) >= limit:
+            break
         sel = slot == k
-        peers = np.unique(peer[sel])
-        if peers.size < 3:
-            continue
-        tk = float(t[sel].mean())
-        anchors, ranges, ids = [], [], []
-        for p in peers:
-            other = slog.robots.get(int(p))
-            if other is None:
-                continue
-            xy = em.interp_poses([tk], other.odom_t_s, other.true_pose)[0, :2]
-            anchors.append(xy)
-            ranges.append(float(r[sel & (peer == p)].mean()))
-            ids.append(int(p))
-        if len(ranges) >= 3:
-            rounds.append((tk, ids, np.asarray(anchors), np.asarray(ranges)))
-    return rounds
+        ids = [int(p) for p in np.unique(peer[sel]) if int(p) in slog.robots]
+        if len(ids) >= 3:
+            ranges = [float(r[sel & (peer == p)].mean()) for p in ids]
+            found.append((float(t[sel].mean()), ids, ranges))
+    # every peer's true positions at all its rounds in one interpolation
+    times: dict[int, list[float]] = {}
+    for tk, ids, _ in found:
+        for p in ids:
+            times.setdefault(p, []).append(tk)
+    at: dict[int, dict[float, FloatArray]] = {}
+    for p, ts in times.items():
+        xy = em.interp_poses(ts, slog.robots[p].odom_t_s, slog.robots[p].true_pose)
+        at[p] = dict(zip(ts, xy, strict=True))
+    return [
+        (tk, ids, np.asarray([at[p][tk][:2] for p in ids]), np.asarray(ranges))
+        for tk, ids, ranges in found
+    ]
 
 
 def _team_round_times(slog: SensorLog, sigma_m: float) -> list[float]:
@@ -815,13 +818,17 @@ def _team_round_times(slog: SensorLog, sigma_m: float) -> list[float]:
     rounds = sorted(
         (tk, rid, peers, r)
         for rid in slog.robot_ids
-        for tk, peers, _A, r in _range_rounds(slog, rid)[:200]
+        for tk, peers, _A, r in _range_rounds(slog, rid, 200)
     )
+    tks = [tk for tk, *_ in rounds]
+    odom = {
+        mid: em.interp_poses(tks, slog.robots[mid].odom_t_s, slog.robots[mid].odom_pose)
+        for mid in members
+    }
     out: list[float] = []
-    for tk, rid, peers, r in rounds:
+    for k, (tk, rid, peers, r) in enumerate(rounds):
         for mid, member in members.items():
-            rl = slog.robots[mid]
-            x, y, th = (float(v) for v in em.interp_poses([tk], rl.odom_t_s, rl.odom_pose)[0])
+            x, y, th = (float(v) for v in odom[mid][k])
             member.predict((x, y, th), tk)
         t0 = time.perf_counter()
         team.update_ranges(rid, peers, r, np.full(len(peers), sigma_m))
@@ -846,7 +853,7 @@ def team_cpu(slog: SensorLog, estimator: Estimator, truth: TruthGrid) -> dict[st
         if estimator != "team":
             x0, y0, th0 = (float(v) for v in rl.start_pose)
             loc = Localizer((x0, y0, th0), estimator=estimator)
-            for tk, _peers, A, r in _range_rounds(slog, rid)[:200]:
+            for tk, _peers, A, r in _range_rounds(slog, rid, 200):
                 k = 3 if estimator == "paper" else A.shape[0]
                 t0 = time.perf_counter()
                 loc.update_ranges(A[:k], r[:k], np.full(k, sigma), tk)
