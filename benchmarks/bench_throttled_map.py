@@ -6,7 +6,7 @@ Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_throttled_map.py [
 
 RUN_DIR is a mission directory of ``teamd eval`` (``teamd-eval/runs/<world>-team-tdma-5hz``,
 with its ``logs/`` and ``seen_truth.npz``). Without one, a 600 s lava-tube TDMA mission is run
-first (about 30 s). Each robot's scans are replayed at TEAM's own poses by the agents' rule
+first (about a minute). Each robot's scans are replayed at TEAM's own poses by the agents' rule
 (:meth:`teamd.eval.metrics.ScanReplay.agent_rule`) into a grid with the given ``l_free``; the
 throttled log keeps the scans a 0.1 Hz LiDAR delivers (:func:`teamd.eval.harness._throttled`).
 Printed per variant: the absolute pixel error and coverage of both maps against the
