@@ -40,17 +40,9 @@ def _map(
         rid: em.interp_poses(slog.robots[rid].scan_t_s, traj[rid][:, 0], traj[rid][:, 4:7])
         for rid in slog.robot_ids
     }
-    args = (
-        truths.seen,
-        slog.beam_angles_rad,
-        float(slog.meta.get("lidar_max_m", 3.5)),
-        float(slog.meta.get("lidar_min_m", 0.12)),
-    )
     cfg = GridConfig(resolution_m=truths.seen.resolution_m, l_free=l_free, free_probability=p_free)
-    replay = em.ScanReplay.agent_rule(*args, config=cfg)
-    t, who, P, R, moving = h._scan_table(slog, poses)
     end = max(float(r.scan_t_s[-1]) for r in slog.robots.values() if r.n_scans)
-    replay.run(t, who, P, R, np.array([end]), moving)
+    _, replay = h._replay(truths.seen, slog, poses, np.array([end]), agent_rule=True, config=cfg)
     return h._map_final_dict(replay.merged(), truths)
 
 

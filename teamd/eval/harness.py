@@ -345,16 +345,21 @@ def _replay(
     checkpoints_s: FloatArray,
     *,
     agent_rule: bool = False,
+    config: GridConfig | None = None,
 ) -> tuple[list[em.MapSample], em.ScanReplay]:
     """Replay ``slog``'s scans at ``poses`` (per robot, one per scan): the thinned common rule
-    for map-error curves, or the agent's own rule (what ``Agent._lidar`` integrates)."""
+    for map-error curves, or the agent's own rule (what ``Agent._lidar`` integrates), into
+    grids with ``config`` (default: ``GridConfig`` at the truth's resolution)."""
     args = (
         truth,
         slog.beam_angles_rad,
         float(slog.meta.get("lidar_max_m", 3.5)),
         float(slog.meta.get("lidar_min_m", 0.12)),
     )
-    replay = em.ScanReplay.agent_rule(*args) if agent_rule else em.ScanReplay(*args)
+    if agent_rule:
+        replay = em.ScanReplay.agent_rule(*args, config=config)
+    else:
+        replay = em.ScanReplay(*args, config=config)
     t, who, P, R, moving = _scan_table(slog, poses)
     return replay.run(t, who, P, R, checkpoints_s, moving), replay
 
